@@ -38,6 +38,7 @@ TESTED = {
     "plot_04_smile.py",
     "plot_05_keratometry_alpins.py",
     "plot_06_cohort_report.py",
+    "plot_07_gap_diagnosis.py",
 }
 
 if not TUTORIALS.is_dir():  # pragma: no cover - an install without the docs/ tree
@@ -192,4 +193,33 @@ def test_cohort_report(tmp_path, monkeypatch, capsys):
     text = g["text"]
     assert "**all pass**" in text and "## Alpins vector analysis" in text
     assert "Post-operative keratometry" in out
+    assert shown == [1]
+
+
+def test_gap_diagnosis(tmp_path, monkeypatch, capsys):
+    g, out, shown = run_tutorial("plot_07_gap_diagnosis.py", tmp_path, monkeypatch, capsys)
+    data, truth = g["data"], g["truth"]
+    # the synthetic outcome is the simulation plus the hidden effect plus noise: the hidden
+    # efficacy (delivered change larger than simulated, on myopic corrections) makes the
+    # simulation too steep, more so above 4 D
+    assert data.n == 40 and np.all(truth <= data.km_post_sim + 1e-12)
+    assert np.std(data.km_post_meas - truth) < 0.3
+    strata = {(s["factor"], s["level"]): s for s in g["w"]["strata"]["km_D"]}
+    assert strata[("all", "all")]["mean"] > 0
+    assert strata[("correction", ">= 4 D")]["mean"] > strata[("correction", "< 4 D")]["mean"]
+    ranked = g["ranked"]
+    # found blind, and the held-out error shrinks; the baselines are reported beside it
+    assert ranked["ranking"][0]["effect"] == "treatment_efficacy"
+    assert ranked["verdict"] == "treatment_efficacy"
+    ms = ranked["models"]
+    assert ms["selected"]["rmse"] < ms["simulation"]["rmse"]
+    assert {"nomogram", "bias"} <= set(ms)
+    # the benchmark: every scenario scored, the null one with few false positives
+    rows = {r["scenario"]: r for r in g["bench"]["rows"]}
+    assert set(rows) == {s.name for s in g["SCENARIOS"]}
+    assert rows["treatment_efficacy"]["detection_rate"] >= 0.5
+    assert rows["null"]["false_positive_rate"] <= 0.3
+    # diagnose_data is what `skcornea gap diagnose` reports: all three schemes
+    assert set(g["res"]["cv"]) == {"patient", "procedure", "magnitude"}
+    assert "verdict: treatment_efficacy" in out and "synthetic twin benchmark" in out
     assert shown == [1]
