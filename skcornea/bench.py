@@ -1,4 +1,4 @@
-"""Benchmarks that print their figures: ``skcornea bench dome15``.
+"""Benchmarks that print their figures: ``skcornea bench dome15`` and ``skcornea bench solver``.
 
 dome15 is the cross-code case of ``shared/benchmarks/dome15/README.md``: a thick corneal
 dome, uncoupled HGO (C10 = 60 kPa, k1 = 125 kPa, k2 = 900, Abaqus/FEBio volumetric energy with
@@ -23,7 +23,8 @@ from skcornea.model import Model, PressureLoad
 from skcornea.newton import NewtonOptions, solve
 from skcornea.units import mmhg_to_mpa
 
-__all__ = ["dome15", "DOME15_PEER", "shipped_dome15_mesh"]
+__all__ = ["dome15", "dome15_model", "DOME15_PEER", "shipped_dome15_mesh", "newton_profile",
+           "compare_solver_settings"]
 
 DOME15_PEER = {
     "code": "established C++ FE code (shared/benchmarks/dome15/README.md)",
@@ -54,8 +55,129 @@ def _limbus_nodes(mesh, name="limbus"):
     return basis.get_dofs(mesh.boundaries[name]).all()
 
 
+def dome15_model(mesh_file=None, element_size=None, intorder=2, kernel="numba"):
+    """The dome15 model exactly as specified.
+
+    Returns
+    -------
+    model : skcornea.model.Model
+    source : str
+        Where the mesh came from.
+    mesh_s : float
+        Seconds spent reading or building the mesh.
+    """
+    from skcornea.meshes import load_msh
+    from skcornea.meshes.dome import dome_mesh
+
+    t0 = time.perf_counter()
+    if element_size is not None:
+        mesh = dome_mesh(element_size)
+        source = f"gmsh, h = {element_size} mm"
+    else:
+        path = shipped_dome15_mesh() if mesh_file is None else mesh_file
+        with resources.as_file(path) if mesh_file is None else nullcontext(path) as p:
+            mesh = load_msh(p)
+        source = str(mesh_file or "dome15_h0.3.msh.gz (shipped)")
+    t_mesh = time.perf_counter() - t0
+    n_nodes = mesh.doflocs.shape[1]
+    limbus = _limbus_nodes(mesh)
+    cons = build_constraints(n_nodes, fixed_dofs=(3 * limbus[:, None] + np.arange(3)).ravel())
+    material = HGOParameters(0.060, 0.125, 900.0, Volumetric.from_bulk_modulus("abaqus", 5.0))
+    load = PressureLoad(mesh.boundaries["posterior"], mmhg_to_mpa(15.0), "IOP")
+    model = Model(mesh, material, cons, [load], fibres=xy_fibres, intorder=intorder,
+                  kernel=kernel)
+    return model, source, t_mesh
+
+
+def _apex(mesh):
+    apex = int(np.argmin(np.linalg.norm(mesh.doflocs, axis=0)))
+    if np.linalg.norm(mesh.doflocs[:, apex]) > 1e-9:
+        raise RuntimeError("dome15: no mesh node at the apex (origin)")
+    return apex
+
+
+PROFILE_ROWS = ("assembly", "reduction", "symmetry_check", "analysis", "factorization", "solve",
+                "other")
+"""Rows of the ``--profile`` table of one Newton iteration (see :func:`newton_profile`)."""
+
+
+def _profiled(stats, path_end, name):
+    """Cumulative seconds and calls of the function ``name`` defined in a file ending with
+    ``path_end`` (summed over its definitions), from a ``pstats.Stats``."""
+    seconds = calls = 0
+    for (filename, _, func), (_, nc, _, ct, _) in stats.stats.items():
+        if func == name and filename.replace(os.sep, "/").endswith(path_end):
+            seconds += ct
+            calls += nc
+    return seconds, calls
+
+
+def newton_profile(model, options):
+    """One Newton solve of ``model`` under cProfile, split into the rows of :data:`PROFILE_ROWS`.
+
+    ``assembly`` is the element kernel and the follower pressure's element terms;
+    ``reduction`` puts element contributions into the reduced CSR system T^T K T, T^T f
+    (:meth:`skcornea.forms.scatter.Scatter.matrix` and ``vector``; with the numba kernel the
+    volume part of T^T K T is fused into the kernel and counted as assembly) and takes the
+    upper triangle for the SPD mode (:meth:`skcornea.model.Model.upper`); ``symmetry_check``
+    is the one |K - K^T| of :meth:`~skcornea.model.Model.is_symmetric`; ``analysis``,
+    ``factorization`` and ``solve`` are the linear solver's phases as it times them; ``other``
+    is the rest of the Newton loop (line search, norms, the linear residual check K dq + R,
+    bookkeeping).  The profiler adds its own
+    overhead per Python call (small here: the costly parts are few calls into compiled code).
+
+    Returns
+    -------
+    result : skcornea.newton.NewtonResult
+    split : dict
+        Seconds per row, summed over the solve.
+    calls : dict
+        Calls of the functions behind each row.
+    """
+    import cProfile
+    import pstats
+
+    prof = cProfile.Profile()
+    prof.enable()
+    try:
+        result = solve(model, options=options)
+    finally:
+        prof.disable()
+    st = pstats.Stats(prof)
+    parts = {
+        "assembly": [("skcornea/model.py", "_internal"), ("forms/pressure.py", "follower_pressure")],
+        "reduction": [("forms/scatter.py", "matrix"), ("forms/scatter.py", "vector"),
+                      ("skcornea/model.py", "upper")],
+        "symmetry_check": [("skcornea/model.py", "is_symmetric")],
+    }
+    split, calls = {}, {}
+    for row, funcs in parts.items():
+        found = [_profiled(st, *f) for f in funcs]
+        split[row] = sum(f[0] for f in found)
+        calls[row] = {f"{path}:{name}": n for (path, name), (_, n) in zip(funcs, found)}
+    tm = result.timings  # the solver's phases, timed by the solver itself
+    for row in ("analysis", "factorization", "solve"):
+        split[row] = tm.get(row, 0.0)
+    split["other"] = tm["wall"] - sum(split.values())
+    return result, split, calls
+
+
+def profile_table(split, iterations, factorization_s):
+    """Text table of a :func:`newton_profile` split: seconds per iteration and their ratio to
+    one numeric factorisation."""
+    n = max(iterations, 1)
+    fact = factorization_s / n
+    lines = [f"{'part':16s} {'s/iteration':>12s} {'/factorisation':>15s}"]
+    for row in PROFILE_ROWS:
+        v = split[row] / n
+        lines.append(f"{row:16s} {v:12.4f} {v / fact if fact > 0 else float('nan'):15.3f}")
+    tot = sum(split.values()) / n
+    lines.append(f"{'iteration':16s} {tot:12.4f} {tot / fact if fact > 0 else float('nan'):15.3f}")
+    return "\n".join(lines)
+
+
 def dome15(mesh_file=None, element_size=None, intorder=2, backend="auto", progress=False,
-           rtol=1e-10, kernel="numba"):
+           rtol=1e-10, kernel="numba", profile=False):
     """Solve dome15 exactly as specified and return its figures as a dict.
 
     Parameters
@@ -72,6 +194,10 @@ def dome15(mesh_file=None, element_size=None, intorder=2, backend="auto", progre
         Relative residual tolerance (the benchmark asks for 1e-10).
     kernel : {"numba", "numpy"}
         Volume assembly kernel of :class:`skcornea.model.Model`.
+    profile : bool
+        Run the Newton solve under cProfile and add ``profile_per_iteration_s`` and
+        ``profile_over_factorization`` (the rows of :func:`newton_profile`); the other
+        timings then include the profiler's overhead.
 
     Returns
     -------
@@ -85,50 +211,20 @@ def dome15(mesh_file=None, element_size=None, intorder=2, backend="auto", progre
         iteration over one numeric factorisation; ``steady_iteration_over_factorization``
         leaves out the one-time analysis.  Both are ratios of times measured in the same run.
     """
-    from skcornea.meshes import load_msh
-    from skcornea.meshes.dome import dome_mesh
-
     load_before = os.getloadavg()[0]
     t0 = time.perf_counter()
-    if element_size is not None:
-        mesh = dome_mesh(element_size)
-        source = f"gmsh, h = {element_size} mm"
-    else:
-        path = shipped_dome15_mesh() if mesh_file is None else mesh_file
-        with resources.as_file(path) if mesh_file is None else nullcontext(path) as p:
-            mesh = load_msh(p)
-        source = str(mesh_file or "dome15_h0.3.msh.gz (shipped)")
-    t_mesh = time.perf_counter() - t0
-
+    model, source, t_mesh = dome15_model(mesh_file, element_size, intorder, kernel)
+    mesh = model.mesh
     n_nodes = mesh.doflocs.shape[1]
-    limbus = _limbus_nodes(mesh)
-    cons = build_constraints(n_nodes, fixed_dofs=(3 * limbus[:, None] + np.arange(3)).ravel())
-    material = HGOParameters(0.060, 0.125, 900.0, Volumetric.from_bulk_modulus("abaqus", 5.0))
-    load = PressureLoad(mesh.boundaries["posterior"], mmhg_to_mpa(15.0), "IOP")
-    model = Model(mesh, material, cons, [load], fibres=xy_fibres, intorder=intorder,
-                  kernel=kernel)
-    result = solve(model, options=NewtonOptions(rtol=rtol, backend=backend, progress=progress))
+    options = NewtonOptions(rtol=rtol, backend=backend, progress=progress)
+    if profile:
+        result, split, _ = newton_profile(model, options)
+    else:
+        result = solve(model, options=options)
     wall = time.perf_counter() - t0
 
-    apex = int(np.argmin(np.linalg.norm(mesh.doflocs, axis=0)))
-    if np.linalg.norm(mesh.doflocs[:, apex]) > 1e-9:
-        raise RuntimeError("dome15: no mesh node at the apex (origin)")
-    tm = result.timings
-    n_it = result.iterations
-    n_fact = max(1, n_it)
-    element_s = (tm.get("constitutive", 0.0) + tm.get("element_matrices", 0.0)
-                 + tm.get("element_kernel", 0.0))
-    assembly_s = element_s + tm.get("scatter", 0.0)
-    solve_loop = tm["wall"]
-    per_it = solve_loop / max(n_it, 1)
-    fact_per = tm.get("factorization", 0.0) / n_fact
-    parts = {"constitutive_and_element": element_s, "scatter": tm.get("scatter", 0.0),
-             "factorization": tm.get("factorization", 0.0), "solve": tm.get("solve", 0.0),
-             "analysis": tm.get("analysis", 0.0)}
-    parts["other"] = solve_loop - sum(parts.values())
-    steady = (solve_loop - parts["analysis"]) / max(n_it, 1)
-    peak_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    return {
+    apex = _apex(mesh)
+    out = {
         "case": "dome15",
         "mesh": source,
         "elements": int(mesh.t.shape[1]),
@@ -139,34 +235,173 @@ def dome15(mesh_file=None, element_size=None, intorder=2, backend="auto", progre
         "kernel": model.kernel,
         "evaluations": dict(model.counts),
         "apex_uz_mm": float(result.u[3 * apex + 2]),
-        "newton_iterations": int(n_it),
+        "newton_iterations": int(result.iterations),
         "load_steps": int(result.load_steps),
         "cutbacks": int(result.cutbacks),
         "residual_history": [h["relative_residual"] for h in result.history if h["accepted"]],
         "final_relative_residual": float(result.history[-1]["relative_residual"]),
         "wall_s": wall,
-        "time_split_s": {
-            "mesh": t_mesh,
-            "setup": tm.get("setup", 0.0),
-            "constitutive": tm.get("constitutive", 0.0),
-            "element_matrices": tm.get("element_matrices", 0.0),
-            "element_kernel": tm.get("element_kernel", 0.0),
-            "scatter": tm.get("scatter", 0.0),
-            "analysis": tm.get("analysis", 0.0),
-            "factorization": tm.get("factorization", 0.0),
-            "solve": tm.get("solve", 0.0),
-            "newton_total": solve_loop,
-        },
-        "assembly_s": assembly_s,
-        "per_iteration_s": per_it,
-        "factorization_per_iteration_s": fact_per,
-        "iteration_over_factorization": per_it / fact_per if fact_per > 0 else None,
-        "per_iteration_split_s": {k: v / max(n_it, 1) for k, v in parts.items()},
-        "steady_iteration_over_factorization": steady / fact_per if fact_per > 0 else None,
+        "time_split_s": {"mesh": t_mesh, **_time_split(result.timings)},
+    }
+    out.update(_iteration_figures(result))
+    if profile:
+        n = max(result.iterations, 1)
+        fact = split["factorization"] / n
+        out["profile_per_iteration_s"] = {k: split[k] / n for k in PROFILE_ROWS}
+        out["profile_over_factorization"] = {k: split[k] / n / fact for k in PROFILE_ROWS}
+        out["profile_table"] = profile_table(split, result.iterations, split["factorization"])
+    peak_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    out.update({
         "peak_memory_gb": peak_kb / 1024**2,
         "peer": DOME15_PEER,
         "wall_over_peer": wall / DOME15_PEER["wall_s"],
         "machine": f"{platform.machine()}, {platform.python_implementation()} {platform.python_version()}",
+        "cpus": os.cpu_count(),
+        "load_average_1min": [load_before, os.getloadavg()[0]],
+    })
+    return out
+
+
+def _time_split(tm):
+    return {
+        "setup": tm.get("setup", 0.0),
+        "constitutive": tm.get("constitutive", 0.0),
+        "element_matrices": tm.get("element_matrices", 0.0),
+        "element_kernel": tm.get("element_kernel", 0.0),
+        "scatter": tm.get("scatter", 0.0),
+        "analysis": tm.get("analysis", 0.0),
+        "factorization": tm.get("factorization", 0.0),
+        "solve": tm.get("solve", 0.0),
+        "newton_total": tm["wall"],
+    }
+
+
+def _iteration_figures(result):
+    """Per-iteration figures of a Newton solve from its timings (see :func:`dome15`)."""
+    tm = result.timings
+    n_it = max(result.iterations, 1)
+    element_s = (tm.get("constitutive", 0.0) + tm.get("element_matrices", 0.0)
+                 + tm.get("element_kernel", 0.0))
+    assembly_s = element_s + tm.get("scatter", 0.0)
+    solve_loop = tm["wall"]
+    per_it = solve_loop / n_it
+    fact_per = tm.get("factorization", 0.0) / n_it
+    parts = {"constitutive_and_element": element_s, "scatter": tm.get("scatter", 0.0),
+             "factorization": tm.get("factorization", 0.0), "solve": tm.get("solve", 0.0),
+             "analysis": tm.get("analysis", 0.0)}
+    parts["other"] = solve_loop - sum(parts.values())
+    steady = (solve_loop - parts["analysis"]) / n_it
+    return {
+        "assembly_s": assembly_s,
+        "per_iteration_s": per_it,
+        "factorization_per_iteration_s": fact_per,
+        "iteration_over_factorization": per_it / fact_per if fact_per > 0 else None,
+        "per_iteration_split_s": {k: v / n_it for k, v in parts.items()},
+        "steady_iteration_over_factorization": steady / fact_per if fact_per > 0 else None,
+    }
+
+
+def solver_configurations():
+    """The PARDISO settings :func:`compare_solver_settings` alternates: MKL's defaults (as the
+    package used them before) and the package's defaults."""
+    from skcornea.linsolve import MKL_DEFAULTS, PardisoSettings
+
+    return {"mkl-defaults": MKL_DEFAULTS, "default": PardisoSettings()}
+
+
+def compare_solver_settings(repeat=3, mesh_file=None, element_size=None, eye=None,
+                            eye_element_size=1.5, configurations=None, log=None):
+    """Alternate Newton solves (dome15, or one whole eye) under PARDISO settings, in one run.
+
+    The machine is shared and its load changes during a run, so the configurations take turns
+    (A B A B ...) and the comparison is of medians over the repetitions.
+
+    Parameters
+    ----------
+    repeat : int
+        Solves per configuration.
+    mesh_file, element_size :
+        dome15's mesh (see :func:`dome15`).
+    eye : str, optional
+        A cohort eye id: time its whole simulation (:func:`skcornea.simulate.simulate_eye`,
+        without pictures) instead of dome15.
+    eye_element_size : float
+        In-plane element size of the eye [mm].
+    configurations : dict, optional
+        Name -> :class:`skcornea.linsolve.PardisoSettings` (default
+        :func:`solver_configurations`).
+    log : callable, optional
+        Called with a line of text after every solve (progress).
+
+    Returns
+    -------
+    dict
+        ``runs`` (every solve's figures, in order), ``median`` (per configuration) and
+        ``max_relative_difference`` of the answer (apex uz, or post-operative Km) between the
+        configurations.
+    """
+    from skcornea.linsolve import pardiso_settings
+
+    if repeat < 1:
+        raise ValueError(f"repeat = {repeat}: must be >= 1")
+    configs = configurations or solver_configurations()
+    load_before = os.getloadavg()[0]
+    runs = []
+    if eye is None:
+        model, source, _ = dome15_model(mesh_file, element_size)
+        apex = _apex(model.mesh)
+        with np.errstate(all="ignore"):  # compile/load the kernels outside the timings
+            model.evaluate(np.zeros(model.n_reduced), 1.0, want_tangent=True)
+        case = {"case": "dome15", "mesh": source, "free_dofs": int(model.n_reduced)}
+    else:
+        from skcornea.simulate import simulate_eye
+
+        case = {"case": "eye", "eye": eye, "element_size_mm": eye_element_size}
+    for rep in range(repeat):
+        for name, settings in configs.items():
+            with pardiso_settings(settings):
+                if eye is None:
+                    model.timings = {}
+                    model.counts = {"residual": 0, "tangent": 0}
+                    result = solve(model, options=NewtonOptions())
+                    fig = _iteration_figures(result)
+                    tm = result.timings
+                    n = max(result.iterations, 1)
+                    row = {"newton_loop_s": tm["wall"], "newton_iterations": result.iterations,
+                           "iteration_over_factorization": fig["iteration_over_factorization"],
+                           "steady_iteration_over_factorization":
+                               fig["steady_iteration_over_factorization"],
+                           "solve_over_factorization":
+                               tm["solve"] / tm["factorization"] if tm["factorization"] else None,
+                           "factorization_per_iteration_s": fig["factorization_per_iteration_s"],
+                           "solve_per_iteration_s": tm["solve"] / n,
+                           "analysis_s": tm["analysis"],
+                           "answer": float(result.u[3 * apex + 2])}
+                else:
+                    s = simulate_eye(eye, element_size_mm=eye_element_size, pictures=False)
+                    row = {"wall_s": s["wall_s"],
+                           "newton_iterations": sum(st["newton_iterations"] for st in s["steps"]),
+                           "answer": s["steps"][-1]["keratometry"]["km_d"]}
+            row.update({"configuration": name, "repetition": rep,
+                        "load_average_1min": os.getloadavg()[0]})
+            runs.append(row)
+            if log is not None:
+                log(", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}"
+                              for k, v in row.items()))
+    median = {}
+    for name in configs:
+        rows = [r for r in runs if r["configuration"] == name]
+        median[name] = {k: float(np.median([r[k] for r in rows])) for k in rows[0]
+                        if isinstance(rows[0][k], (int, float)) and k != "repetition"}
+    answers = np.array([r["answer"] for r in runs])
+    return {
+        **case,
+        "configurations": {k: {"ordering": v.ordering, "refinement_steps": v.refinement_steps}
+                           for k, v in configs.items()},
+        "repeat": repeat,
+        "median": median,
+        "max_relative_difference": float(np.ptp(answers) / np.abs(answers).max()),
+        "runs": runs,
         "cpus": os.cpu_count(),
         "load_average_1min": [load_before, os.getloadavg()[0]],
     }

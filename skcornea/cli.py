@@ -3,7 +3,8 @@
 Commands print human-readable progress on stderr and machine-readable results (JSON) on stdout
 or into ``--json FILE``::
 
-    skcornea bench dome15 [--mesh FILE | --element-size H] [--kernel numba|numpy] [--json FILE]
+    skcornea bench dome15 [--mesh FILE | --element-size H] [--kernel numba|numpy] [--profile] [--json FILE]
+    skcornea bench solver [--repeat N] [--eye R13 [--element-size H]] [--json FILE]
     skcornea bench inverse [--eyes R17,R38] [--element-size H]
     skcornea bench wiop [--iops 8,16,30] [--eye R13]
     skcornea simulate [--eye R13] [--out DIR] [--element-size H]
@@ -35,7 +36,20 @@ def _bench_dome15(args):
     from skcornea.bench import dome15
 
     result = dome15(mesh_file=args.mesh, element_size=args.element_size, intorder=args.intorder,
-                    backend=args.backend, progress=not args.quiet, kernel=args.kernel)
+                    backend=args.backend, progress=not args.quiet, kernel=args.kernel,
+                    profile=args.profile)
+    if args.profile:
+        print(result["profile_table"], file=sys.stderr)
+    _emit(result, args.json)
+    return 0
+
+
+def _bench_solver(args):
+    from skcornea.bench import compare_solver_settings
+
+    log = None if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
+    result = compare_solver_settings(repeat=args.repeat, eye=args.eye,
+                                     eye_element_size=args.element_size, log=log)
     _emit(result, args.json)
     return 0
 
@@ -263,8 +277,19 @@ def build_parser():
     d.add_argument("--backend", default="auto", choices=["auto", "pardiso", "scipy"])
     d.add_argument("--kernel", default="numba", choices=["numba", "numpy"],
                    help="volume assembly: compiled fused kernel (default) or the numpy reference")
+    d.add_argument("--profile", action="store_true",
+                   help="profile the Newton loop: table of assembly, reduction, analysis,"
+                   " factorisation, solve, other per iteration (on stderr, and in the JSON)")
     d.add_argument("--json", help="also write the JSON result to this file")
     d.set_defaults(func=_bench_dome15)
+    sv = bsub.add_parser("solver", help="PARDISO settings: MKL's defaults vs the package's,"
+                         " alternated in one run (dome15, or a whole eye)")
+    sv.add_argument("--repeat", type=int, default=3, help="solves per configuration")
+    sv.add_argument("--eye", help="time this cohort eye's whole simulation instead of dome15")
+    sv.add_argument("--element-size", type=float, default=1.5,
+                    help="in-plane element size of the eye [mm] (default 1.5)")
+    sv.add_argument("--json", help="also write the JSON result to this file")
+    sv.set_defaults(func=_bench_solver)
     inv = bsub.add_parser("inverse", help="reference geometry: Newton-Krylov vs fixed point")
     inv.add_argument("--eyes", default="R17,R38", help="cohort eyes (default: softest, stiffest)")
     inv.add_argument("--element-size", type=float, default=0.8, help="element size [mm]")
