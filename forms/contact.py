@@ -138,13 +138,29 @@ class ContactPairs:
             return np.maximum(t, 0.0)
         return np.where(self.active, t, 0.0)
 
-    def update_active_set(self, u):
-        """Primal-dual active set update: active where lambda - epsilon g > 0.
+    def update_active_set(self, u, band=0.0):
+        """Primal-dual active set update with an optional hysteresis band.
+
+        With the trial pressure :math:`t = \\lambda - \\epsilon g`, a point becomes active where
+        :math:`t > b` and inactive where :math:`t < -b`; for :math:`|t| \\le b` it keeps its
+        status (``band`` :math:`b \\ge 0` [MPa]; 0: the plain update, active where t > 0).
+        The band bounds what a point that keeps its status can do wrong: an active point may
+        carry a tension up to b, an inactive one penetrate up to :math:`b/\\epsilon`.  It stops
+        points whose trial pressure is within round-off of zero from switching back and forth
+        (the active set "chatter" of Hintermueller, Ito & Kunisch, SIAM J. Optim. 13 (2003)
+        865, whose convergence proof assumes strict complementarity).
 
         Returns the number of points whose status changed.
         """
-        new = self.trial_pressure(u) > 0.0
-        changed = int(np.count_nonzero(new != self.active)) if self.active is not None else len(new)
+        if not (np.isfinite(band) and band >= 0.0):
+            raise ValueError(f"band = {band!r}: must be finite and >= 0 [MPa]")
+        t = self.trial_pressure(u)
+        if self.active is None:
+            new = t > 0.0
+            changed = len(new)
+        else:
+            new = np.where(self.active, t >= -band, t > band)
+            changed = int(np.count_nonzero(new != self.active))
         self.active = new
         return changed
 

@@ -76,7 +76,12 @@ class ModelOptions:
     centre_diameter_mm : float
         Diameter of that central zone [mm].
     divisions : int
-        Elements through the stroma (flap, cap and lens layers have their own counts).
+        Element layers through the stroma below the flap/cap and lens layers.
+    flap_divisions : int
+        Element layers through a LASIK flap or a SMILE cap (>= 2).
+    lens_divisions : int
+        Element layers through the lens-shaped layer that is removed (PRK/LASIK ablation volume,
+        SMILE lenticule).
     epithelium : EpitheliumHandling
         Which surface moves to remove the epithelium (see :mod:`skcornea.geometry`).
     limbus : LimbusCondition
@@ -110,6 +115,8 @@ class ModelOptions:
     centre_element_size_mm: float = 0.5
     centre_diameter_mm: float = 9.5
     divisions: int = 3
+    flap_divisions: int = 2
+    lens_divisions: int = 1
     epithelium: EpitheliumHandling = EpitheliumHandling.POSTERIOR_SHIFT
     limbus: LimbusCondition = LimbusCondition.RADIAL
     fibre_orientation: FibreOrientation = FibreOrientation.TANGENT
@@ -131,6 +138,10 @@ class ModelOptions:
                              f" [0.02, element_size_mm = {self.element_size_mm}] mm")
         if not (1 <= int(self.divisions) <= 40):
             raise ValueError(f"divisions = {self.divisions!r}: allowed 1..40")
+        if not (2 <= int(self.flap_divisions) <= 12):
+            raise ValueError(f"flap_divisions = {self.flap_divisions!r}: allowed 2..12")
+        if not (1 <= int(self.lens_divisions) <= 8):
+            raise ValueError(f"lens_divisions = {self.lens_divisions!r}: allowed 1..8")
         if not (0.0 < self.circumferential_zone_mm <= 3.0):
             raise ValueError(f"circumferential_zone_mm = {self.circumferential_zone_mm!r}:"
                              " allowed (0, 3] mm")

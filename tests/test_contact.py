@@ -111,3 +111,31 @@ def test_pairing_finds_the_coincident_points():
     with pytest.raises(ValueError, match="penalty"):
         pair_surfaces(mesh, np.zeros(3 * mesh.doflocs.shape[1]), mesh.boundaries["iface_upper"],
                       upper, mesh.boundaries["iface"], lower, penalty=0.0)
+
+
+def test_active_set_band_keeps_the_status_of_points_within_it():
+    mesh, upper, lower = two_blocks()
+    _, pairs = _model(mesh, upper, lower, 100.0)
+    n = 3 * mesh.doflocs.shape[1]
+    npts = len(pairs.g0)
+    # trial pressures t = -eps g spread over [-2b, 2b], set through the reference gaps
+    b = 1e-4
+    t = np.linspace(-2 * b, 2 * b, npts)
+    pairs.g0 = -t / pairs.penalty
+    u = np.zeros(n)
+    assert np.allclose(pairs.trial_pressure(u), t)
+    for start in (True, False):
+        pairs.active = np.full(npts, start)
+        changed = pairs.update_active_set(u, band=b)
+        inside = np.abs(t) <= b
+        # within the band: unchanged; outside: the sign decides
+        assert np.all(pairs.active[inside] == start)
+        assert np.all(pairs.active[t > b]) and not np.any(pairs.active[t < -b])
+        assert changed == np.count_nonzero(pairs.active != start)
+    # band 0 is the plain primal-dual update (a point at exactly t = 0 keeps its status)
+    for start in (True, False):
+        pairs.active = np.full(npts, start)
+        pairs.update_active_set(u, band=0.0)
+        assert np.array_equal(pairs.active, t >= 0 if start else t > 0)
+    with pytest.raises(ValueError, match="band"):
+        pairs.update_active_set(u, band=-1.0)

@@ -31,6 +31,8 @@ def mesh(eye, surfaces, options):
                       flap_diameter=flap.diameter_mm, hinge_length=flap.hinge_length_mm,
                       hinge_position=flap.hinge_position_deg, ablation_depth=t,
                       zone_diameter=min(t.treated_diameter_mm, flap.diameter_mm - 0.05),
+                      flap_divisions=options.flap_divisions,
+                      lens_divisions=options.lens_divisions,
                       **profiles.mesh_options(options)).mesh
 
 

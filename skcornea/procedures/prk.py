@@ -23,6 +23,7 @@ def mesh(eye, surfaces, options):
     t = profiles.ablation_depth(eye)
     return prk_mesh(surfaces.anterior, surfaces.posterior, 2.0 * surfaces.limbus_radius_mm,
                     options.element_size_mm, ablation_depth=t, zone_diameter=t.treated_diameter_mm,
+                    lens_divisions=options.lens_divisions,
                     **profiles.mesh_options(options)).mesh
 
 

@@ -29,6 +29,8 @@ def mesh(eye, surfaces, options):
                       lenticule_diameter=lent.diameter_mm,
                       incision_length=cap.incision_length_mm,
                       incision_position=cap.incision_position_deg,
+                      cap_divisions=options.flap_divisions,
+                      lenticule_divisions=options.lens_divisions,
                       **profiles.mesh_options(options)).mesh
 
 

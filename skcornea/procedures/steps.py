@@ -70,6 +70,13 @@ class ContactOptions:
         Active-set updates made between Newton iterations (semismooth Newton, see
         :func:`skcornea.newton.solve`) before the status is frozen within each solve and
         updated only between converged solves (primal-dual active set); 0: only between solves.
+    active_set_band_mpa : float
+        Hysteresis of the active-set updates [MPa]
+        (:meth:`skcornea.forms.contact.ContactPairs.update_active_set`): a point switches on
+        when its trial pressure exceeds the band and off when it falls below minus the band.
+        An active point may then carry a tension up to the band and an inactive one penetrate
+        up to band / penalty (0.1 nm with the defaults).  The default, 1e-4 MPa (0.75 mmHg),
+        is 2 % of the interface suction; 0 is the plain update.
     """
 
     penalty_mpa_per_mm: float = 1.0e3
@@ -78,12 +85,16 @@ class ContactOptions:
     max_active_set_updates: int = 15
     inner_rtol: float = 1.0e-5
     semismooth_updates: int = 12
+    active_set_band_mpa: float = 1.0e-4
 
     def __post_init__(self):
         for name in ("penalty_mpa_per_mm", "max_penetration_um", "inner_rtol"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"ContactOptions.{name} = {v!r}: must be finite and > 0")
+        if not (np.isfinite(self.active_set_band_mpa) and 0.0 <= self.active_set_band_mpa < 0.01):
+            raise ValueError(f"ContactOptions.active_set_band_mpa = {self.active_set_band_mpa!r}:"
+                             " allowed [0, 0.01) MPa")
         if self.inner_rtol >= 1.0:
             raise ValueError(f"ContactOptions.inner_rtol = {self.inner_rtol!r}: allowed (0, 1)")
         if isinstance(self.semismooth_updates, bool) or int(self.semismooth_updates) \
@@ -236,7 +247,7 @@ def _release_solve(state, model, name, t0, **extra):
         if semismooth[0] >= co.semismooth_updates:
             return 0
         v = model.displacement(q, 1.0)
-        n = sum(c.update_active_set(v) for c in model.contacts)
+        n = sum(c.update_active_set(v, co.active_set_band_mpa) for c in model.contacts)
         semismooth[0] += n > 0
         semismooth[1] += n > 0
         return n
@@ -259,7 +270,7 @@ def _release_solve(state, model, name, t0, **extra):
     active_updates = uzawa = since_uzawa = 0
     converged = loose is tight
     while True:
-        changed = sum(c.update_active_set(u) for c in model.contacts)
+        changed = sum(c.update_active_set(u, co.active_set_band_mpa) for c in model.contacts)
         pen = max([float(-min(c.gap(u).min(), 0.0)) for c in model.contacts], default=0.0)
         if changed:
             active_updates += 1
