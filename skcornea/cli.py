@@ -13,6 +13,10 @@ or into ``--json FILE``::
     skcornea gap diagnose RUN_DIR [--out DIR] [--benchmark FILE] [--json FILE]
     skcornea gap benchmark [--quick] [--run RUN_DIR] [--out DIR] [--json FILE]
     skcornea alpins cohort [COHORT_DIR] [--convention correction|appendix|both] [--json FILE]
+    skcornea tonometry simulate-set --out DIR --n N [--chunk K] [--seed S]
+    skcornea tonometry train [--set FILE] [--out FILE]
+    skcornea material estimate SEQUENCE [--eye R13 | --km D --cct UM] [--iop P]
+    skcornea bench material | bench airpuff
 """
 
 import argparse
@@ -165,13 +169,30 @@ def _add_cohort_parser(sub):
     p.set_defaults(func=_cohort_report)
 
 
+def _gap_threads():
+    """One BLAS/OpenMP thread for the gap commands unless the environment sets them.
+
+    Their numerics are many tiny dense problems (3 x 3 barycentric transforms of Delaunay
+    triangulations, 6-parameter least squares), where threads only add synchronisation: on
+    the loaded 2-core machine `gap diagnose` of a 58-eye run took 4 min 43 s with the default
+    threads and 32 s with one.  Effective only before numpy is first imported (as here).
+    """
+    for name in ("MKL_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS",
+                 "NUMBA_NUM_THREADS"):  # skcornea.cohort.THREAD_ENV_VARS (imports numpy)
+        os.environ.setdefault(name, "1")
+
+
 def _gap_diagnose(args):
+    import time
+
+    _gap_threads()
     from skcornea.gap.report import diagnose
 
+    t0 = time.perf_counter()
     result = diagnose(args.run_dir, out_dir=args.out, benchmark=args.benchmark)
     cv = result["cv"].get("patient", {})
     print(f"gap report: {result['report']}; verdict (leave-one-patient-out):"
-          f" {cv.get('verdict')}", file=sys.stderr)
+          f" {cv.get('verdict')}; {time.perf_counter() - t0:.1f} s", file=sys.stderr)
     _emit(result, args.json)
     return 0
 
@@ -179,6 +200,7 @@ def _gap_diagnose(args):
 def _gap_benchmark(args):
     import os
 
+    _gap_threads()
     from skcornea.gap.synthetic import format_table, run_benchmark
 
     data = None
@@ -260,6 +282,125 @@ def _add_alpins_parser(sub):
     c.set_defaults(func=_alpins_cohort)
 
 
+def _tonometry_simulate_set(args):
+    from skcornea.tonometry.simset import SimulationSetOptions, simulate_set
+
+    opts = SimulationSetOptions(element_size_mm=args.element_size, divisions=args.divisions,
+                                substeps=args.substeps)
+    result = simulate_set(args.out, args.n, chunk=args.chunk, seed=args.seed, options=opts,
+                          progress=not args.quiet)
+    print(f"simulation set {args.out}: {result['done']}/{args.n} done, {result['failed']} failed,"
+          f" {result['simulated']} simulated now ({result['seconds_per_sample']} s each)",
+          file=sys.stderr)
+    _emit(result, args.json)
+    return 0
+
+
+def _tonometry_train(args):
+    from skcornea.tonometry.estimator import ESTIMATOR_FILE, EstimatorOptions
+    from skcornea.tonometry.material import train_material_estimator
+
+    out = args.out or ESTIMATOR_FILE
+    est = train_material_estimator(args.set, out, EstimatorOptions(seed=args.seed),
+                                   progress=None if args.quiet else
+                                   (lambda m: print(m, file=sys.stderr, flush=True)))
+    _emit({"estimator": str(out), **est.info}, args.json)
+    return 0
+
+
+def _bench_material(args):
+    from skcornea.tonometry.material import benchmark_material
+
+    benchmark_material(estimator=args.estimator, train_set=args.train_set,
+                       test_set=args.test_set, retrain=args.retrain)
+    return 0
+
+
+def _bench_airpuff(args):
+    from skcornea.tonometry.airpuff import airpuff_refinement
+
+    airpuff_refinement(eye_id=args.eye, levels=args.levels, substeps=[
+        int(v) for v in args.substeps.split(",")])
+    return 0
+
+
+def _material_estimate(args):
+    from skcornea.tonometry.corvis import read_sequence
+    from skcornea.tonometry.estimator import load_estimator
+    from skcornea.tonometry.material import estimate_material
+
+    seq = read_sequence(args.sequence)
+    topo = None
+    if args.eye:
+        from skcornea.cohort_data import load_eye
+
+        topo = load_eye(args.eye).topography
+    elif args.km is not None or args.cct is not None:
+        topo = {"km_d": args.km, "cct_um": args.cct,
+                "posterior_radius_mm": args.posterior_radius}
+        topo = {k: v for k, v in topo.items() if v is not None}
+    result = estimate_material(seq, topo, args.iop, load_estimator(args.estimator),
+                               args.allow_extrapolation)
+    _emit({"sequence": str(args.sequence), **result}, args.json)
+    return 0
+
+
+def _add_material_parser(sub):
+    m = sub.add_parser("material", help="estimate C10, k1, k2 from a Corvis sequence (issue 8)")
+    msub = m.add_subparsers(dest="material_command", required=True)
+    e = msub.add_parser("estimate", help="C10, k1, k2 with their ensemble spread, JSON",
+                        description="Read a Corvis deformation sequence (the JSON or CSV format"
+                        " of skcornea.tonometry.corvis), take the geometry from --eye, --km/--cct"
+                        " or the file, the IOP from --iop, the file or wIOP (Eq. 1), and run the"
+                        " shipped network ensemble.  Inputs outside the training ranges are"
+                        " warned about ('extrapolating') and listed in the result.")
+    e.add_argument("sequence", help="a .json or .csv sequence file")
+    e.add_argument("--eye", help="cohort eye id whose topography to use (e.g. R13)")
+    e.add_argument("--km", type=float, help="mean anterior keratometry [D]")
+    e.add_argument("--cct", type=float, help="central corneal thickness [um]")
+    e.add_argument("--posterior-radius", type=float,
+                   help="posterior apical radius [mm] (default 0.81 x the anterior one)")
+    e.add_argument("--iop", type=float, help="IOP [mmHg] (default: the file's, else wIOP)")
+    e.add_argument("--allow-extrapolation", action="store_true",
+                   help="accept a time of max velocity outside Eq. (1)'s range (warned)")
+    e.add_argument("--estimator", help="estimator file (default: the shipped one)")
+    e.add_argument("--json", help="also write the JSON result to this file")
+    e.set_defaults(func=_material_estimate)
+
+
+def _add_tonometry_parser(sub):
+    t = sub.add_parser("tonometry", help="Corvis ST air puff: simulation set, ROM and network"
+                       " training (issue 8)")
+    tsub = t.add_subparsers(dest="tonometry_command", required=True)
+    s = tsub.add_parser("simulate-set", help="simulate a seeded Latin-hypercube set of air puffs"
+                        " (resumable, one file per sample)",
+                        description="Sample C10, k1, k2, IOP and the geometry (Km, CCT,"
+                        " posterior/anterior radius ratio) with a seeded Latin hypercube over"
+                        " documented ranges and simulate each air puff into OUT/sample_NNNNN.npz."
+                        "  A killed or chunked run resumes: finished samples are skipped.")
+    s.add_argument("--out", required=True, help="set folder (created, or resumed)")
+    s.add_argument("--n", type=int, required=True, help="size of the design")
+    s.add_argument("--chunk", type=int, help="simulate at most this many missing samples now")
+    s.add_argument("--seed", type=int, default=1, help="Latin-hypercube seed (default 1)")
+    s.add_argument("--element-size", type=float, default=1.5,
+                   help="in-plane element size [mm] (default 1.5, uniform)")
+    s.add_argument("--divisions", type=int, default=1, help="stromal layers (default 1)")
+    s.add_argument("--substeps", type=int, default=1, help="Newmark steps per frame (default 1)")
+    s.add_argument("--json", help="also write the JSON result to this file")
+    s.set_defaults(func=_tonometry_simulate_set)
+    tr = tsub.add_parser("train", help="rebuild the material estimator (ROM + network ensemble)"
+                         " from a simulation set, seeded",
+                         description="POD and polynomial ROM of the simulation set, a"
+                         " ROM-generated training set, and the torch MLP ensemble; writes the"
+                         " estimator file (default: the shipped one).")
+    tr.add_argument("--set", help="compact set file or set folder (default: the shipped"
+                    " training set)")
+    tr.add_argument("--out", help="estimator file to write (default: the shipped one)")
+    tr.add_argument("--seed", type=int, default=0, help="seed (default 0, the shipped one)")
+    tr.add_argument("--json", help="also write the JSON result to this file")
+    tr.set_defaults(func=_tonometry_train)
+
+
 def build_parser():
     """The argparse parser of ``skcornea`` (also used to document the CLI)."""
     p = argparse.ArgumentParser(prog="skcornea", description=__doc__.split("\n\n")[0])
@@ -315,6 +456,22 @@ def build_parser():
                    " (default: ModelOptions' converged default)")
     e.add_argument("--json", help="also write the JSON result to this file")
     e.set_defaults(func=_bench_eyes)
+    mt = bsub.add_parser("material", help="material estimator: held-out ROM error, MAPE of C10,"
+                         " k1, k2 on independent simulations, inference time")
+    mt.add_argument("--estimator", help="estimator file (default: the shipped one)")
+    mt.add_argument("--train-set", help="compact training set (default: the shipped one)")
+    mt.add_argument("--test-set", help="compact test set (default: the shipped one)")
+    mt.add_argument("--retrain", action="store_true", help="rebuild the estimator first")
+    mt.set_defaults(func=_bench_material)
+    ap = bsub.add_parser("airpuff", help="air puff: cost per run and the mesh / time-step"
+                         " differences of the observables")
+    ap.add_argument("--eye", default="R13", help="cohort eye (default R13)")
+    ap.add_argument("--levels", default="1.5:1,1.5:2,1.0:2",
+                    help="meshes 'h:divisions,...' coarse to fine (uniform h; default"
+                    " 1.5:1,1.5:2,1.0:2)")
+    ap.add_argument("--substeps", default="1,2",
+                    help="Newmark steps per frame compared on the coarsest mesh (default 1,2)")
+    ap.set_defaults(func=_bench_airpuff)
 
     s = sub.add_parser("simulate", help="simulate one eye: reference geometry, IOP, surgery, SimK")
     s.add_argument("--eye", default="R13", help="cohort eye id (default: the example eye R13)")
@@ -327,6 +484,8 @@ def build_parser():
     _add_cohort_parser(sub)
     _add_gap_parser(sub)
     _add_alpins_parser(sub)
+    _add_tonometry_parser(sub)
+    _add_material_parser(sub)
     return p
 
 

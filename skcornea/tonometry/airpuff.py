@@ -63,7 +63,8 @@ from skcornea.tonometry.observables import AirPuffObservables, SurfaceSampler, e
 
 __all__ = ["CORNEA_DENSITY_T_PER_MM3", "FRIEDENWALD_RIGIDITY_PER_UL", "CORVIS_FRAME_RATE_HZ",
            "CORVIS_FRAMES", "LimbusSupport", "AirPuffProfile", "AirPuffOptions", "AirPuffResult",
-           "scleral_support_stiffness", "run_airpuff", "simulate_airpuff", "benchmark_wiop"]
+           "scleral_support_stiffness", "run_airpuff", "simulate_airpuff", "benchmark_wiop",
+           "airpuff_refinement"]
 
 CORNEA_DENSITY_T_PER_MM3 = 1.05e-9
 """Corneal density 1050 kg/m^3 in t/mm^3."""
@@ -519,5 +520,79 @@ def benchmark_wiop(iops_mmhg=(8.0, 12.0, 16.0, 22.0, 30.0), c10_kpa=(30.0, 78.0,
     ts = [e["time_max_velocity_ms"] for e in out["material_sweep"]]
     if ts:
         out["material_time_spread_ms"] = round(max(ts) - min(ts), 4)
+    print(json.dumps(out, indent=2), file=stream or sys.stdout)
+    return out
+
+
+# ------------------------------------------------------------------------------------------
+# cost and refinement check of the observables the material estimator uses
+
+
+def airpuff_refinement(eye_id="R13", levels="1.5:1,1.5:2,1.0:2", substeps=(1, 2),
+                       positions_mm=None, profile=None, stream=None):
+    """Cost of one air puff per mesh, and the differences of the estimator's observables.
+
+    Runs the cohort eye (its own material and IOP) on uniform meshes ``levels`` (coarse to
+    fine, "h:divisions"), and on the coarsest with each number of Newmark ``substeps`` per
+    frame.  Compares with the finest mesh (and with the most substeps): the relative L2
+    difference of the anterior deformation sequence at the estimator's positions (this bounds
+    the change of its POD coefficients, the modes being orthonormal), and the changes of the
+    deformation amplitude, the time of maximum velocity and the applanation times.  Prints one
+    JSON object and returns it.
+    """
+    from skcornea.cohort_data import load_eye
+    from skcornea.eyemodel import ModelOptions
+    from skcornea.tonometry.estimator import DEFAULT_POSITIONS_MM
+    from skcornea.tonometry.rom import profile_deformation
+
+    xs = DEFAULT_POSITIONS_MM if positions_mm is None else np.asarray(positions_mm, dtype=float)
+    eye = load_eye(eye_id)
+    parsed = []
+    for item in levels.split(","):
+        h, div = item.split(":")
+        parsed.append((float(h), int(div)))
+    runs = [(h, div, 1) for h, div in parsed]
+    runs += [(parsed[0][0], parsed[0][1], int(s)) for s in substeps if int(s) != 1]
+    results = []
+    for h, div, sub in runs:
+        mo = ModelOptions(element_size_mm=h, centre_element_size_mm=None, divisions=div)
+        t = time.perf_counter()
+        r = simulate_airpuff(eye, mo, profile, AirPuffOptions(substeps=sub))
+        wall = time.perf_counter() - t
+        results.append({"element_size_mm": h, "divisions": div, "substeps": sub,
+                        "nodes": r.info["n_nodes"], "seconds": round(wall, 2),
+                        "seq": profile_deformation(r.anterior_x_mm, r.anterior_z_mm, xs),
+                        "obs": r.observables})
+
+    def diff(a, b):
+        da, db = a["obs"], b["obs"]
+
+        def d(name):
+            va, vb = getattr(da, name), getattr(db, name)
+            return None if va is None or vb is None else round(va - vb, 4)
+
+        return {"sequence_relative_l2": round(float(np.linalg.norm(a["seq"] - b["seq"])
+                                                    / np.linalg.norm(b["seq"])), 5),
+                "deformation_amplitude_mm": d("deformation_amplitude_mm"),
+                "time_max_velocity_ms": d("time_max_velocity_ms"),
+                "first_applanation_time_ms": d("first_applanation_time_ms"),
+                "second_applanation_time_ms": d("second_applanation_time_ms")}
+
+    finest = results[len(parsed) - 1]
+    out = {"eye": eye_id, "runs": [], "mesh_differences_to_finest": [],
+           "time_step_differences": []}
+    for r in results:
+        out["runs"].append({k: r[k] for k in ("element_size_mm", "divisions", "substeps",
+                                              "nodes", "seconds")}
+                           | {k: (None if v is None else round(v, 4))
+                              for k, v in r["obs"].to_dict().items()})
+    for r in results[:len(parsed) - 1]:
+        out["mesh_differences_to_finest"].append(
+            {"mesh": f"{r['element_size_mm']}:{r['divisions']}"} | diff(r, finest))
+    if len(results) > len(parsed):
+        most = results[-1]
+        for r in [results[0]] + results[len(parsed):-1]:
+            out["time_step_differences"].append(
+                {"substeps": f"{r['substeps']} vs {most['substeps']}"} | diff(r, most))
     print(json.dumps(out, indent=2), file=stream or sys.stdout)
     return out

@@ -13,15 +13,36 @@ matrix,
 
 with r the smallest rank whose modes hold a fraction ``energy`` of
 :math:`\sum \sigma_m^2` (the mean squared deviation).  The coefficients c are the network's
-inputs (issue 8, item 4-5).  Not yet here: the regression from (material, geometry, IOP) to c
-and its validation on unseen simulations (a later increment).
+inputs (issue 8, item 4-5).
+
+The device sees the anterior edge at fixed image columns, so a sequence is first resampled at
+fixed spatial positions x_j along the meridian (:func:`profile_deformation`), and the
+snapshots are those resampled deformations.
+
+Regression (:class:`SequenceROM`)
+---------------------------------
+From the sampled variables p (C10, k1, k2, IOP, Km, CCT, Rp/Ra; :mod:`~skcornea.tonometry.simset`)
+to the POD coefficients, a polynomial ridge regression on the logarithms of the inputs mapped
+to [0, 1] over their sampling ranges, :math:`\xi_i = \ln(p_i / lo_i) / \ln(hi_i / lo_i)`
+[choice: the deformation depends on stiffness, pressure and thickness roughly as power
+laws, so a low-degree polynomial in the logarithms fits better than in the values]:
+
+.. math::
+
+    \hat c(p) = W^T \phi(\xi(p)), \qquad
+    W = \arg\min \|\Phi W - C\|^2 + \lambda \|W\|^2 \ (\text{no penalty on the constant}),
+
+:math:`\phi` all monomials of total degree <= ``degree``.  Its error on simulations it did not
+see is measured by :meth:`SequenceROM.relative_error` (the benchmark prints it);
+:func:`cross_validate_rom` gives the k-fold error used to choose the degree and the penalty.
 """
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
-__all__ = ["PODBasis", "sequence_vector", "pod_basis"]
+__all__ = ["PODBasis", "sequence_vector", "profile_deformation", "pod_basis",
+           "polynomial_features", "SequenceROM", "fit_rom", "cross_validate_rom"]
 
 
 @dataclass(frozen=True)
@@ -101,3 +122,178 @@ def pod_basis(snapshots, energy=0.999, max_rank=None):
         r = min(r, int(max_rank))
     held = float(np.sum(sig[:r] ** 2) / total) if total > 0 else 1.0
     return PODBasis(mean=mean, modes=Vt[:r].copy(), singular_values=sig, energy=held)
+
+
+def profile_deformation(anterior_x_mm, anterior_z_mm, positions_mm):
+    """Inward deformation of the anterior profile at fixed positions, per frame.
+
+    :math:`d_k(x_j) = -(z_k(x_j) - z_0(x_j))`, each frame's deformed profile (x_k, z_k)
+    interpolated linearly at the fixed positions x_j (as the device's fixed image columns).
+
+    Parameters
+    ----------
+    anterior_x_mm, anterior_z_mm : array_like (n_frames, n_points)
+        Deformed profile per frame (x increasing along each row).
+    positions_mm : array_like (n_x,)
+        Inside every frame's x range.
+
+    Returns
+    -------
+    ndarray (n_frames, n_x)
+    """
+    X = np.asarray(anterior_x_mm, dtype=float)
+    Z = np.asarray(anterior_z_mm, dtype=float)
+    xs = np.asarray(positions_mm, dtype=float)
+    if X.shape != Z.shape or X.ndim != 2:
+        raise ValueError(f"profiles must be (n_frames, n_points) of equal shapes; got {X.shape}"
+                         f" and {Z.shape}")
+    if xs.min() < X[:, 0].max() or xs.max() > X[:, -1].min():
+        raise ValueError(f"positions [{xs.min():.3g}, {xs.max():.3g}] mm leave the profiles'"
+                         f" common x range [{X[:, 0].max():.3g}, {X[:, -1].min():.3g}] mm")
+    z = np.array([np.interp(xs, X[k], Z[k]) for k in range(X.shape[0])])
+    return -(z - z[0])
+
+
+def polynomial_features(xi, degree):
+    """All monomials of total degree <= ``degree`` of the columns of xi (m, d), constant first."""
+    from itertools import combinations_with_replacement
+
+    xi = np.atleast_2d(np.asarray(xi, dtype=float))
+    cols = [np.ones(xi.shape[0])]
+    for deg in range(1, int(degree) + 1):
+        for idx in combinations_with_replacement(range(xi.shape[1]), deg):
+            cols.append(np.prod(xi[:, idx], axis=1))
+    return np.column_stack(cols)
+
+
+@dataclass(frozen=True)
+class SequenceROM:
+    """POD basis plus a polynomial ridge regression from the sampled variables to its
+    coefficients (module docstring).
+
+    Attributes
+    ----------
+    basis : PODBasis
+    positions_mm : ndarray (n_x,)
+        Meridian positions of the sequences.
+    n_frames : int
+    ranges : skcornea.tonometry.simset.SamplingRanges
+    degree : int
+    ridge : float
+    weights : ndarray (n_features, rank)
+    """
+
+    basis: PODBasis
+    positions_mm: np.ndarray
+    n_frames: int
+    ranges: object
+    degree: int
+    ridge: float
+    weights: np.ndarray
+
+    def inputs(self, parameters):
+        """xi in [0, 1]^7 of parameters (m, 7): logarithms, unit-scaled over the ranges."""
+        p = np.atleast_2d(np.asarray(parameters, dtype=float))
+        if np.any(p <= 0):
+            raise ValueError("the ROM's inputs must be > 0 (it regresses on their logarithms)")
+        lo, hi = self.ranges.bounds
+        return np.log(p / lo) / np.log(hi / lo)
+
+    def coefficients(self, parameters):
+        """Predicted POD coefficients (m, rank)."""
+        return polynomial_features(self.inputs(parameters), self.degree) @ self.weights
+
+    def sequences(self, parameters):
+        """Predicted sequence vectors (m, n_frames n_x)."""
+        return self.basis.reconstruct(self.coefficients(parameters))
+
+    def relative_error(self, parameters, snapshots):
+        """Per-sequence ||s_ROM - s|| / ||s|| and the POD projection's own error."""
+        S = np.atleast_2d(np.asarray(snapshots, dtype=float))
+        norm = np.linalg.norm(S, axis=1)
+        rom = np.linalg.norm(self.sequences(parameters) - S, axis=1) / norm
+        proj = np.linalg.norm(self.basis.reconstruct(self.basis.coefficients(S)) - S,
+                              axis=1) / norm
+        return rom, proj
+
+
+def fit_rom(parameters, snapshots, positions_mm, n_frames, ranges=None, energy=0.9999,
+            max_rank=12, degree=3, ridge=1e-4, basis=None):
+    """Fit a :class:`SequenceROM` to simulated sequences.
+
+    Parameters
+    ----------
+    parameters : array_like (m, 7)
+        Sampled variables, :data:`skcornea.tonometry.simset.PARAMETER_NAMES` order.
+    snapshots : array_like (m, n_frames n_x)
+        Sequence vectors on ``positions_mm`` (:func:`profile_deformation`, flattened).
+    positions_mm : array_like (n_x,)
+    n_frames : int
+    ranges : SamplingRanges, optional
+    energy, max_rank
+        Of :func:`pod_basis`.
+    degree : int
+        Total degree of the polynomial regression (1..4).
+    ridge : float
+        Ridge penalty lambda (>= 0) on the non-constant terms, relative to the number of
+        samples (the penalty is ``ridge * m``).
+    basis : PODBasis, optional
+        Use this basis (e.g. a larger set's, for cross-validation on fixed modes) instead of
+        the POD of ``snapshots``.
+
+    Returns
+    -------
+    SequenceROM
+    """
+    from skcornea.tonometry.simset import SamplingRanges
+
+    P = np.atleast_2d(np.asarray(parameters, dtype=float))
+    S = np.asarray(snapshots, dtype=float)
+    if P.shape[0] != S.shape[0]:
+        raise ValueError(f"{P.shape[0]} parameter rows but {S.shape[0]} snapshots")
+    if not (1 <= int(degree) <= 4):
+        raise ValueError(f"degree = {degree!r}: allowed 1..4")
+    if not (np.isfinite(ridge) and ridge >= 0):
+        raise ValueError(f"ridge = {ridge!r}: must be finite and >= 0")
+    basis = basis or pod_basis(S, energy=energy, max_rank=max_rank)
+    rom = SequenceROM(basis=basis, positions_mm=np.asarray(positions_mm, dtype=float),
+                      n_frames=int(n_frames), ranges=ranges or SamplingRanges(),
+                      degree=int(degree), ridge=float(ridge), weights=np.zeros(0))
+    Phi = polynomial_features(rom.inputs(P), degree)
+    C = basis.coefficients(S)
+    pen = np.full(Phi.shape[1], ridge * P.shape[0])
+    pen[0] = 0.0
+    W = np.linalg.solve(Phi.T @ Phi + np.diag(pen), Phi.T @ C)
+    return replace(rom, weights=W)
+
+
+def cross_validate_rom(parameters, snapshots, basis, degree, ridge, folds=5, seed=0,
+                       ranges=None):
+    """k-fold cross-validation of the regression on fixed POD modes.
+
+    The modes are the whole set's (so that the coefficients of different folds are
+    comparable); each fold's regression is fitted without it and predicts it.
+
+    Returns
+    -------
+    coefficient_errors : ndarray (m, rank)
+        Predicted minus projected coefficients of each sample, predicted without its fold.
+    sequence_errors : ndarray (m,)
+        ||s_ROM - s|| / ||s|| per sample, likewise.
+    """
+    P = np.atleast_2d(np.asarray(parameters, dtype=float))
+    S = np.asarray(snapshots, dtype=float)
+    if not (2 <= int(folds) <= len(P)):
+        raise ValueError(f"folds = {folds!r}: allowed 2..{len(P)} (the number of samples)")
+    parts = np.array_split(np.random.default_rng(seed).permutation(len(P)), int(folds))
+    C = basis.coefficients(S)
+    res = np.zeros_like(C)
+    err = np.zeros(len(P))
+    positions = np.zeros(1)
+    for f in parts:
+        keep = np.setdiff1d(np.arange(len(P)), f)
+        rom = fit_rom(P[keep], S[keep], positions, 1, ranges, degree=degree, ridge=ridge,
+                      basis=basis)
+        res[f] = rom.coefficients(P[f]) - C[f]
+        err[f] = rom.relative_error(P[f], S[f])[0]
+    return res, err

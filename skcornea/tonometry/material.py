@@ -1,0 +1,193 @@
+r"""Workflows of the material estimator: train it, benchmark it, apply it to a Corvis file.
+
+- :func:`train_material_estimator`: ROM + network from a simulation set (default: the shipped
+  compact training set :data:`TRAIN_SET_FILE`), reproducible from the seed of
+  :class:`~skcornea.tonometry.estimator.EstimatorOptions`; ``skcornea tonometry train``.
+- :func:`benchmark_material`: on an independent simulated test set (default
+  :data:`TEST_SET_FILE`, another Latin-hypercube seed, used neither for the ROM nor for the
+  network): the ROM's held-out sequence error, the MAPE of C10, k1, k2 (targets of issue 8:
+  8 %, 30 %, 25 %), the inference time per eye; ``skcornea bench material``.
+- :func:`estimate_material`: a :class:`~skcornea.tonometry.corvis.CorvisSequence` and a
+  topography -> the parameters with their ensemble spread; ``skcornea material estimate``.
+"""
+
+from dataclasses import asdict, replace
+import json
+from pathlib import Path
+import sys
+import time
+
+import numpy as np
+
+from skcornea.tonometry.estimator import (build_estimator, estimate_from_deformation,
+                                          load_estimator)
+from skcornea.tonometry.rom import fit_rom
+from skcornea.tonometry.simset import MATERIAL_NAMES, PARAMETER_NAMES, load_compact_set
+
+__all__ = ["TRAIN_SET_FILE", "TEST_SET_FILE", "train_material_estimator", "benchmark_material",
+           "estimate_material", "mape"]
+
+_DATA = Path(__file__).parent / "data"
+TRAIN_SET_FILE = _DATA / "airpuff_set_train.npz"
+"""The shipped training simulations (compact form of ``skcornea tonometry simulate-set --n 100
+--seed 1``)."""
+TEST_SET_FILE = _DATA / "airpuff_set_test.npz"
+"""The shipped independent test simulations (``--n 25 --seed 2``)."""
+
+
+def mape(estimate, truth):
+    """Mean absolute percentage error per column, 100 mean(|e - t| / |t|)."""
+    e, t = np.atleast_2d(estimate), np.atleast_2d(truth)
+    return 100.0 * np.mean(np.abs(e - t) / np.abs(t), axis=0)
+
+
+def train_material_estimator(train_set=None, out=None, options=None, progress=None):
+    """Build the estimator from a simulation set and save it.
+
+    Parameters
+    ----------
+    train_set : str or Path, optional
+        A compact set file or a set folder (default :data:`TRAIN_SET_FILE`).
+    out : str or Path, optional
+        Where to write it (default: not written).
+    options : EstimatorOptions, optional
+    progress : callable, optional
+        ``progress(message)``.
+
+    Returns
+    -------
+    MaterialEstimator
+    """
+    s = load_compact_set(train_set or TRAIN_SET_FILE)
+    est = build_estimator(s.parameters, s.snapshots, s.positions_mm, s.times_ms, options,
+                          progress=progress)
+    if out:
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
+        est.save(out)
+    return est
+
+
+def benchmark_material(estimator=None, train_set=None, test_set=None, retrain=False,
+                       stream=None, repeats=200):
+    """Held-out ROM error and parameter MAPE on independent simulations; prints JSON.
+
+    Parameters
+    ----------
+    estimator : str, Path or MaterialEstimator, optional
+        Default: the shipped one.
+    train_set, test_set : str or Path, optional
+        Default: the shipped sets.
+    retrain : bool
+        Rebuild the estimator from ``train_set`` first (and time it).
+    stream : file-like, optional
+    repeats : int
+        Repetitions of the per-eye inference timing.
+
+    Returns
+    -------
+    dict
+    """
+    train = load_compact_set(train_set or TRAIN_SET_FILE)
+    test = load_compact_set(test_set or TEST_SET_FILE)
+    if retrain:
+        est = train_material_estimator(train_set, options=None)
+    elif estimator is None or isinstance(estimator, (str, Path)):
+        est = load_estimator(estimator)
+    else:
+        est = estimator
+    if not np.allclose(test.positions_mm, est.positions_mm):
+        raise ValueError("the test set's positions differ from the estimator's")
+    rom = fit_rom(train.parameters, train.snapshots, train.positions_mm, len(train.times_ms),
+                  est.ranges, degree=est.info["rom_degree"], ridge=est.info["rom_ridge"],
+                  basis=est.basis)
+    rom_err, proj_err = rom.relative_error(test.parameters, test.snapshots)
+    idx_mat = [PARAMETER_NAMES.index(n) for n in MATERIAL_NAMES]
+    truth = test.parameters[:, idx_mat]
+    rows, estimates, stds = [], [], []
+    for p, d in zip(test.parameters, test.deformation_mm):
+        r = estimate_from_deformation(d, test.times_ms, p[4], p[5], p[6], iop_mmhg=p[3],
+                                      estimator=est)
+        estimates.append([r[n] for n in MATERIAL_NAMES])
+        stds.append([r[n + "_std"] for n in MATERIAL_NAMES])
+    estimates, stds = np.array(estimates), np.array(stds)
+    err = mape(estimates, truth)
+    # the ROM's own sequences of the test parameters through the network: the error the network
+    # alone makes where the ROM is exact
+    c_rom = rom.coefficients(test.parameters)
+    m_rom, _, _ = est.predict(c_rom, test.parameters[:, 3:])
+    err_rom_inputs = mape(m_rom, truth)
+    d0, p0 = test.deformation_mm[0], test.parameters[0]
+    t0 = time.perf_counter()
+    for _ in range(int(repeats)):
+        estimate_from_deformation(d0, test.times_ms, p0[4], p0[5], p0[6], iop_mmhg=p0[3],
+                                  estimator=est)
+    t_inf = (time.perf_counter() - t0) / int(repeats)
+    inside = np.abs(estimates - truth) <= 2 * stds
+    targets = {"c10_kpa": 8.0, "k1_kpa": 30.0, "k2": 25.0}
+    out = {"n_train_simulations": int(len(train.parameters)),
+           "n_test_simulations": int(len(test.parameters)),
+           "mesh": train.meta["options"], "test_seed": test.meta["seed"],
+           "train_seed": train.meta["seed"],
+           "rom": {"pod_rank": int(rom.basis.rank),
+                   "held_out_relative_error_median": round(float(np.median(rom_err)), 5),
+                   "held_out_relative_error_max": round(float(rom_err.max()), 5),
+                   "projection_error_median": round(float(np.median(proj_err)), 5)},
+           "mape_percent": {n: round(float(v), 2) for n, v in zip(MATERIAL_NAMES, err)},
+           "targets_percent": targets,
+           "met": {n: bool(v <= targets[n]) for n, v in zip(MATERIAL_NAMES, err)},
+           "mape_percent_on_rom_sequences": {n: round(float(v), 2)
+                                             for n, v in zip(MATERIAL_NAMES, err_rom_inputs)},
+           "within_2_std_fraction": {n: round(float(v), 3)
+                                     for n, v in zip(MATERIAL_NAMES, inside.mean(axis=0))},
+           "inference_ms_per_eye": round(1e3 * t_inf, 3),
+           "training_seconds": est.info.get("training_seconds"),
+           "rom_build_seconds": est.info.get("rom_seconds"),
+           "retrained": bool(retrain),
+           "iop_input": "the imposed IOP (Eq. (1) taken as exact)"}
+    print(json.dumps(out, indent=2), file=stream or sys.stdout)
+    return out
+
+
+def estimate_material(sequence, topography=None, iop_mmhg=None, estimator=None,
+                      allow_extrapolation=False):
+    """Parameters of one eye from a Corvis sequence.
+
+    Parameters
+    ----------
+    sequence : CorvisSequence
+    topography : skcornea.eye.SummaryTopography or dict, optional
+        A topography, or a dict with ``km_d``, ``cct_um`` and optionally
+        ``posterior_radius_mm`` (default: Dubbelman's ratio 0.81); default: the sequence's own.
+    iop_mmhg : float, optional
+        Default: the sequence's ``iop_mmhg``, else wIOP from Eq. (1).
+    estimator : MaterialEstimator, optional
+    allow_extrapolation : bool
+        Accept a time of maximum velocity outside Eq. (1)'s validity range (warned).
+
+    Returns
+    -------
+    dict
+        :func:`~skcornea.tonometry.estimator.estimate_from_deformation`'s result.
+    """
+    from skcornea import units
+    from skcornea.eye import DEFAULT_POSTERIOR_TO_ANTERIOR_RADIUS_RATIO
+    from skcornea.tonometry.estimator import geometry_of
+
+    est = estimator or load_estimator()
+    topo = topography if topography is not None else sequence.topography
+    if hasattr(topo, "keratometry"):
+        km, cct, ratio = geometry_of(topo)
+    else:
+        missing = [k for k in ("km_d", "cct_um") if k not in (topo or {})]
+        if missing:
+            raise ValueError(f"the topography lacks {', '.join(missing)} (give --eye or --km and"
+                             " --cct, or a 'topography' block in the sequence file)")
+        km, cct = float(topo["km_d"]), float(topo["cct_um"])
+        rp = topo.get("posterior_radius_mm")
+        ratio = (DEFAULT_POSTERIOR_TO_ANTERIOR_RADIUS_RATIO if rp is None
+                 else float(rp) / units.power_d_to_radius_mm(km))
+    if iop_mmhg is None:
+        iop_mmhg = sequence.iop_mmhg
+    d = sequence.resampled(est.positions_mm)
+    return estimate_from_deformation(d, sequence.times_ms, km, cct, ratio, iop_mmhg, est,
+                                     allow_extrapolation)
