@@ -234,6 +234,45 @@ def test_surfaces_round_trip(tmp_path):
     assert s["meta"]["eye"] == "R01"
 
 
+def test_surface_signatures_cache_follows_the_surfaces(tmp_path, monkeypatch):
+    """The per-eye cache of the surface-only signatures is reused while surfaces.npz is
+    unchanged, recomputed when it changes, and skipped (not fatal) in a folder that cannot be
+    written."""
+    from skcornea.cohort_data import load_eye
+    from skcornea.gap import data as gdata
+
+    eye = load_eye("R27")
+    d = tmp_path / "R27"
+    d.mkdir()
+    pre = _sphere_points(7.8, step=0.25)
+    signatures.save_surfaces(d / "surfaces.npz", pre, _sphere_points(8.3, step=0.25))
+    first = gdata._eye_signatures(d, eye)
+    cache = d / gdata.SURFACE_CACHE_FILE
+    assert cache.is_file()
+    assert "stromal_softening@0.1" not in first["signatures"]  # needs the mechanics
+    dk = first["km_post_sim_D"] - first["km_pre_sim_D"]
+    assert first["signatures"]["treatment_efficacy"]["km_D"] == pytest.approx(dk, abs=1e-12)
+    assert first["signatures"]["smile_nomogram"]["km_D"] == pytest.approx(dk, abs=1e-12)  # SMILE
+
+    calls = []
+    real = signatures.surface_only_signatures
+    monkeypatch.setattr(signatures, "surface_only_signatures",
+                        lambda *a, **k: calls.append(1) or real(*a, **k))
+    assert gdata._eye_signatures(d, eye) == first and not calls  # from the cache
+    signatures.save_surfaces(d / "surfaces.npz", pre, _sphere_points(8.0, step=0.25))
+    second = gdata._eye_signatures(d, eye)
+    assert calls == [1]  # the eye was re-simulated: recomputed
+    assert second["km_post_sim_D"] == pytest.approx(337.5 / 8.0, abs=2e-3)
+
+    def refuse(*a, **k):
+        raise PermissionError("read-only run folder")
+
+    cache.unlink()
+    monkeypatch.setattr(signatures, "write_signatures", refuse)
+    assert gdata._eye_signatures(d, eye)["signatures"] == second["signatures"]
+    assert not cache.exists()
+
+
 @pytest.fixture(scope="module")
 def dome_state():
     """A coarse HGO dome under 15 mmHg (the dome15 case on an h = 1.2 mesh)."""

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["COVARIATES", "patient_of", "GapData", "load_run"]
+__all__ = ["COVARIATES", "SURFACE_CACHE_FILE", "patient_of", "GapData", "load_run"]
 
 log = logging.getLogger(__name__)
 
@@ -165,32 +165,60 @@ def _jvec(cyl, axis):
     return (float(v.j0_d), float(v.j45_d))
 
 
+SURFACE_CACHE_FILE = "signatures_surface.json"
+"""Per-eye cache of the signatures computed from ``surfaces.npz`` (no equilibrium effects)."""
+
+
+def _sha256(path):
+    import hashlib
+
+    with open(path, "rb") as fh:
+        return hashlib.sha256(fh.read()).hexdigest()
+
+
+def _library_key(effects):
+    """What the surface signatures depend on besides the surfaces: the effects' definitions."""
+    return [[e.name, e.kind, list(e.variants), e.step, list(e.procedures)] for e in effects]
+
+
 def _eye_signatures(eye_dir, eye, recompute_surface=True):
-    """Signature dict of one eye folder: ``signatures.json``, else surface/efficacy
-    signatures from ``surfaces.npz`` (cached in ``signatures_surface.json``)."""
+    """Signature dict of one eye folder: ``signatures.json``, else the surface/efficacy
+    signatures from ``surfaces.npz``.
+
+    The latter are cached in :data:`SURFACE_CACHE_FILE` next to ``surfaces.npz`` with the
+    SHA-256 of ``surfaces.npz`` and the effects' definitions; a cache that does not match
+    both (a re-simulated eye, a changed library) is recomputed.  A folder that cannot be
+    written is read without caching.
+    """
     from skcornea.gap import signatures as S
+    from skcornea.gap.effects import library
 
     p = eye_dir / "signatures.json"
     if p.is_file():
         return S.read_signatures(p)
-    cache = eye_dir / "signatures_surface.json"
-    if cache.is_file():
-        return S.read_signatures(cache)
     npz = eye_dir / "surfaces.npz"
     if not (recompute_surface and npz.is_file()):
         return None
-    from skcornea.gap.effects import library
-
-    surfaces = S.load_surfaces(npz)
+    digest = _sha256(npz)
     effects = [e for e in library() if e.kind != "equilibrium"]
-    k_pre = S.keratometry(*surfaces["pre"])
-    k_post = S.keratometry(*surfaces["post"])
-    sig = S.surface_signatures(surfaces, effects)
-    sig.update(S.efficacy_signatures(eye.plan.procedure.value, k_pre, k_post, effects))
-    content = {"eye": eye.eye_id, "procedure": eye.plan.procedure.value,
-               "km_pre_sim_D": float(k_pre[0]), "km_post_sim_D": float(k_post[0]),
-               "signatures": sig, "source": "surfaces.npz (no equilibrium effects)"}
-    S.write_signatures(cache, content)
+    cache = eye_dir / SURFACE_CACHE_FILE
+    if cache.is_file():
+        try:
+            c = S.read_signatures(cache)
+        except (ValueError, OSError) as exc:
+            log.warning("%s: unreadable cache (%s), recomputing", cache, exc)
+        else:
+            if c.get("surfaces_sha256") == digest and c.get("library") == _library_key(effects):
+                return c
+    content = S.surface_only_signatures(eye.eye_id, eye.plan.procedure.value,
+                                        S.load_surfaces(npz), effects)
+    content["source"] = "surfaces.npz (no equilibrium effects)"
+    content["library"] = _library_key(effects)
+    content["surfaces_sha256"] = digest
+    try:
+        S.write_signatures(cache, content)
+    except OSError as exc:
+        log.info("%s: cache not written (%s)", cache, exc)
     return content
 
 

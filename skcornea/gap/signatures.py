@@ -46,17 +46,18 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from skcornea.gap.effects import library
 
 __all__ = ["SIMK_ZONE_MM", "GRID_SPACING_MM", "anterior_surface", "save_surfaces",
-           "load_surfaces", "keratometry", "surface_field", "surface_signatures",
+           "load_surfaces", "keratometry", "SurfaceChange", "surface_change", "surface_field",
+           "surface_signatures",
            "efficacy_signatures", "perturbed_model", "equilibrium_signatures",
-           "tangent_linear", "softening_region", "zone_mask", "verify_equilibrium_signature", "eye_signatures", "write_signatures",
-           "read_signatures"]
+           "tangent_linear", "softening_region", "zone_mask", "verify_equilibrium_signature",
+           "surface_only_signatures", "eye_signatures", "write_signatures", "read_signatures"]
 
 SIMK_ZONE_MM = 3.0
 """Diameter of the SimK zone [mm] (as the clinic's SimK and simulate_eye)."""
@@ -143,23 +144,72 @@ def keratometry(points, weights, operator="biconic", zone=None):
     return np.array([kk[0], float(v.j0_d), float(v.j45_d)])
 
 
-def _grid_field(xy, values, sigma_mm, spacing=GRID_SPACING_MM):
-    """Gaussian smoothing G_sigma * f of scattered values, returned at the same points."""
-    from scipy.interpolate import LinearNDInterpolator, NearestNDInterpolator, RegularGridInterpolator
-    from scipy.ndimage import gaussian_filter
+@dataclass(frozen=True)
+class SurfaceChange:
+    """The surgical change of the anterior surface of one eye, computed once and shared by
+    every surface effect and kernel width (:func:`surface_change`).
 
+    Attributes
+    ----------
+    xy : ndarray (n, 2)
+        Post-operative surface points in (x, y) [mm].
+    dz : ndarray (n,)
+        :math:`\\Delta z = z_{post} - z_{pre}` at those points [mm].
+    grid : ndarray (m,)
+        Axis of the regular square grid [mm].
+    spacing : float
+        Its spacing [mm] (default :data:`GRID_SPACING_MM`).
+    dz_grid : ndarray (m, m)
+        :math:`\\Delta z` interpolated linearly onto the grid (nearest value outside the
+        convex hull of the points).
+    """
+
+    xy: np.ndarray
+    dz: np.ndarray
+    grid: np.ndarray
+    spacing: float
+    dz_grid: np.ndarray
+
+    def smoothed(self, sigma_mm):
+        """:math:`G_\\sigma * \\Delta z` at the post-op points (Gaussian filter on the grid,
+        edge values extended, then linear interpolation back)."""
+        from scipy.interpolate import RegularGridInterpolator
+        from scipy.ndimage import gaussian_filter
+
+        sm = gaussian_filter(self.dz_grid, sigma_mm / self.spacing, mode="nearest")
+        return RegularGridInterpolator((self.grid, self.grid), sm, bounds_error=False,
+                                       fill_value=None)(self.xy)
+
+
+def _linear_with_nearest(points, values, *at):
+    """Linear interpolation of scattered ``values`` at ``at`` (an (n, 2) array, or the X, Y
+    arrays of a grid), the nearest value outside the convex hull of ``points``."""
+    from scipy.interpolate import LinearNDInterpolator, NearestNDInterpolator
+
+    out = LinearNDInterpolator(points, values)(*at)
+    bad = ~np.isfinite(out)
+    if bad.any():
+        out[bad] = NearestNDInterpolator(points, values)(*(a[bad] for a in at))
+    return out
+
+
+def surface_change(surfaces, spacing=GRID_SPACING_MM):
+    """The :class:`SurfaceChange` of ``surfaces`` (:func:`load_surfaces`): the pre-op surface
+    interpolated linearly at the post-op points, and the change put on the regular grid.
+
+    Two Delaunay triangulations per eye; the Gaussian smoothing of each kernel width is then
+    a filter of the grid (:meth:`SurfaceChange.smoothed`).
+    """
+    pre, post = surfaces["pre"][0], surfaces["post"][0]
+    xy = post[:, :2]
+    dz = post[:, 2] - _linear_with_nearest(pre[:, :2], pre[:, 2], xy)
     r = float(np.hypot(xy[:, 0], xy[:, 1]).max())
     g = np.arange(-r, r + spacing, spacing)
     X, Y = np.meshgrid(g, g, indexing="ij")
-    lin = LinearNDInterpolator(xy, values)(X, Y)
-    bad = ~np.isfinite(lin)
-    if bad.any():
-        lin[bad] = NearestNDInterpolator(xy, values)(X[bad], Y[bad])
-    sm = gaussian_filter(lin, sigma_mm / spacing, mode="nearest")
-    return RegularGridInterpolator((g, g), sm, bounds_error=False, fill_value=None)(xy)
+    return SurfaceChange(xy, dz, g, float(spacing), _linear_with_nearest(xy, dz, X, Y))
 
 
-def surface_field(effect, variant, surfaces):
+def surface_field(effect, variant, surfaces, change=None):
     """The thickening e(x, y) [mm] of a surface effect at the post-op points.
 
     Parameters
@@ -170,23 +220,17 @@ def surface_field(effect, variant, surfaces):
         Kernel width sigma [mm].
     surfaces : dict
         From :func:`load_surfaces`.
+    change : SurfaceChange, optional
+        :func:`surface_change` of ``surfaces``, when already computed.
     """
-    from scipy.interpolate import LinearNDInterpolator, NearestNDInterpolator
-
     if not (np.isfinite(variant) and 0.0 < variant <= 5.0):
         raise ValueError(f"{effect.name}: kernel sigma = {variant!r} mm; allowed (0, 5]")
-    pre, post = surfaces["pre"][0], surfaces["post"][0]
-    xy = post[:, :2]
-    zpre = LinearNDInterpolator(pre[:, :2], pre[:, 2])(xy)
-    bad = ~np.isfinite(zpre)
-    if bad.any():
-        zpre[bad] = NearestNDInterpolator(pre[:, :2], pre[:, 2])(xy[bad])
-    dz = post[:, 2] - zpre
+    if effect.name not in ("epithelial_smoothing", "epithelial_hyperplasia"):
+        raise ValueError(f"no surface field for effect {effect.name!r}")
+    change = surface_change(surfaces) if change is None else change
     if effect.name == "epithelial_smoothing":
-        return _grid_field(xy, dz, variant) - dz
-    if effect.name == "epithelial_hyperplasia":
-        return -_grid_field(xy, dz, variant)
-    raise ValueError(f"no surface field for effect {effect.name!r}")
+        return change.smoothed(variant) - change.dz
+    return -change.smoothed(variant)
 
 
 def surface_signatures(surfaces, effects=None):
@@ -201,6 +245,7 @@ def surface_signatures(surfaces, effects=None):
     effects = [e for e in library() if e.kind in ("surface", "operator")] if effects is None else effects
     pts, w = surfaces["post"]
     out = {}
+    change = None
     for eff in effects:
         if eff.kind == "operator":
             d_post = keratometry(pts, w, "ring") - keratometry(pts, w, "biconic")
@@ -212,7 +257,9 @@ def surface_signatures(surfaces, effects=None):
             continue
         h = eff.step
         for key, var in zip(eff.signature_keys(), eff.variants):
-            e = surface_field(eff, var, surfaces)
+            if change is None:
+                change = surface_change(surfaces)
+            e = surface_field(eff, var, surfaces, change)
             plus, minus = pts.copy(), pts.copy()
             plus[:, 2] += h * e
             minus[:, 2] -= h * e
@@ -496,6 +543,40 @@ def verify_equilibrium_signature(model, u, surface, effect, theta, elements=None
 # ---------------------------------------------------------------------------------------
 # one eye
 
+def surface_only_signatures(eye_id, procedure, surfaces, effects=None):
+    """The signatures of one eye that need only its surfaces: every surface, operator and
+    efficacy effect of ``effects`` (default: the library); equilibrium effects are skipped.
+
+    Returns
+    -------
+    dict
+        ``eye``, ``procedure``, ``km_pre_sim_D``, ``km_post_sim_D``, ``j_pre_sim_D``,
+        ``j_post_sim_D`` and ``signatures`` (as in ``signatures.json``).
+    """
+    effects = [e for e in (library() if effects is None else effects)
+               if e.kind != "equilibrium"]
+    k_pre = keratometry(*surfaces["pre"])
+    k_post = keratometry(*surfaces["post"])
+    sig = {}
+    sig.update(surface_signatures(surfaces, [e for e in effects
+                                             if e.kind in ("surface", "operator")]))
+    sig.update(efficacy_signatures(procedure, k_pre, k_post, effects))
+    _zero_elsewhere(sig, procedure, effects)
+    return {"eye": eye_id, "procedure": procedure,
+            "km_pre_sim_D": float(k_pre[0]), "km_post_sim_D": float(k_post[0]),
+            "j_pre_sim_D": [float(k_pre[1]), float(k_pre[2])],
+            "j_post_sim_D": [float(k_post[1]), float(k_post[2])],
+            "signatures": sig}
+
+
+def _zero_elsewhere(sig, procedure, effects):
+    """Zero signatures for the effects that do not act on ``procedure``."""
+    for e in effects:
+        if procedure not in e.procedures:
+            for key in e.signature_keys():
+                sig[key] = {**sig.get(key, {}), **_sig_dict(np.zeros(3))}
+
+
 def eye_signatures(eye, model, u, surface, elements, surfaces, effects=None):
     """All signatures of one eye (the content of ``signatures.json``).
 
@@ -511,24 +592,14 @@ def eye_signatures(eye, model, u, surface, elements, surfaces, effects=None):
     """
     effects = list(library() if effects is None else effects)
     proc = eye.plan.procedure.value
-    k_pre = keratometry(*surfaces["pre"])
-    k_post = keratometry(*surfaces["post"])
-    sig = {}
-    sig.update(surface_signatures(surfaces, [e for e in effects if e.kind in ("surface", "operator")]))
-    sig.update(efficacy_signatures(proc, k_pre, k_post, effects))
+    content = surface_only_signatures(eye.eye_id, proc, surfaces, effects)
+    sig = content["signatures"]
     sig.update(equilibrium_signatures(model, u, surface, elements, effects))
-    for e in effects:  # effects that do not act on this procedure
-        if proc not in e.procedures:
-            for key in e.signature_keys():
-                sig[key] = {**sig.get(key, {}), **_sig_dict(np.zeros(3))}
-    return {"eye": eye.eye_id, "procedure": proc,
-            "km_pre_sim_D": float(k_pre[0]), "km_post_sim_D": float(k_post[0]),
-            "j_pre_sim_D": [float(k_pre[1]), float(k_pre[2])],
-            "j_post_sim_D": [float(k_post[1]), float(k_post[2])],
-            "effects": {e.name: {"kind": e.kind, "parameter": e.parameter, "unit": e.unit,
-                                 "prior": list(e.prior), "keys": list(e.signature_keys()),
-                                 "variants": list(e.variants)} for e in effects},
-            "signatures": sig}
+    _zero_elsewhere(sig, proc, effects)
+    content["effects"] = {e.name: {"kind": e.kind, "parameter": e.parameter, "unit": e.unit,
+                                   "prior": list(e.prior), "keys": list(e.signature_keys()),
+                                   "variants": list(e.variants)} for e in effects}
+    return content
 
 
 def write_signatures(path, content):
