@@ -178,6 +178,38 @@ def test_cross_validation_finds_planted_effect_and_not_noise():
     assert res0["verdict"] == "none of the candidates"
 
 
+def test_each_effect_is_scored_on_the_eyes_that_have_its_signature():
+    """An effect whose signature exists for only some eyes (equilibrium effects without a
+    signatures.json) is fitted and scored on those eyes alone, exactly as a diagnosis of that
+    subset would; the baselines and the effects with every eye keep all eyes, and
+    ``selected`` chooses only among the latter."""
+    d = _toy(seed=12, theta=0.15, noise=0.1)
+    has = np.isin(d.patient, np.unique(d.patient)[::2])  # half of the patients
+    d.signatures["other"][~has] = np.nan
+    effs = [get_effect("treatment_efficacy"),
+            Effect("other", "efficacy", "f", "-", (-1.0, 1.0), "partial", "none")]
+    raw = cv.cross_validate(d, "patient", effs)
+    assert raw["candidates"] == ["treatment_efficacy"]
+    assert np.all(np.isnan(raw["pred"]["other"][~has]))
+    assert set(raw["selected"]) == {"treatment_efficacy"}
+    res = cv.rank_effects(raw)
+    ms = res["models"]
+    assert ms["simulation"]["n"] == ms["treatment_efficacy"]["n"] == d.n
+    assert ms["other"]["n"] == int(has.sum())
+    # the oracle: the old behaviour (only the eyes with every signature) on the subset
+    sub = cv.rank_effects(cv.cross_validate(d.subset(has), "patient", effs))
+    np.testing.assert_allclose(
+        raw["pred"]["other"][has],
+        cv.cross_validate(d.subset(has), "patient", effs)["pred"]["other"], rtol=0, atol=0)
+    for key in ("mean", "sd", "rmse"):
+        assert ms["other"][key] == pytest.approx(sub["models"]["other"][key], rel=1e-12)
+    assert (ms["other"]["vs_simulation"]["mse_reduction"]
+            == pytest.approx(sub["models"]["other"]["vs_simulation"]["mse_reduction"], rel=1e-12))
+    rk = {r["effect"]: r for r in res["ranking"]}
+    assert rk["other"]["n"] == int(has.sum()) and not rk["other"]["all_eyes"]
+    assert rk["treatment_efficacy"]["all_eyes"]
+
+
 def test_effect_library_validation():
     assert len({e.name for e in LIBRARY}) == len(LIBRARY)
     for e in LIBRARY:
@@ -410,10 +442,18 @@ def test_cli_gap_diagnose_writes_report(tmp_path, capsys):
     from skcornea.cli import main
 
     run = _fake_run(tmp_path / "run")
+    for p in sorted((run / "eyes").glob("*/signatures.json"))[:4]:  # as without the mechanics
+        content = json.loads(p.read_text())
+        del content["signatures"]["iop_change"]
+        p.write_text(json.dumps(content))
     assert main(["-q", "gap", "diagnose", str(run), "--out", str(tmp_path / "rep")]) == 0
     out = json.loads(capsys.readouterr().out)
     for f in out["files"]:
         assert (tmp_path / "rep" / f).is_file()
+    assert out["n_measured"] == 16
+    assert out["signature_coverage"]["iop_change"]["n"] == 12
+    assert out["signature_coverage"]["treatment_efficacy"]["n"] == 16
+    assert out["cv"]["patient"]["models"]["iop_change"]["n"] == 12
     assert out["cv"]["patient"]["verdict"] == "treatment_efficacy"
     text = (tmp_path / "rep" / "gap_report.md").read_text()
     assert "nomogram" in text and "+0.40 +- 0.30" in text

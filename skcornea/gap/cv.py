@@ -42,7 +42,7 @@ from skcornea.gap.effects import library
 from skcornea.gap.fit import fit_bias, fit_effect, fit_nomogram
 from skcornea.gap.residuals import mean_cluster
 
-__all__ = ["SCHEMES", "ALPHA", "CONFOUND_R", "folds", "cross_validate", "paired",
+__all__ = ["SCHEMES", "ALPHA", "CONFOUND_R", "folds", "coverage", "cross_validate", "paired",
            "calibration_test", "can_mimic",
            "rank_effects", "diagnose_effects"]
 
@@ -85,8 +85,26 @@ def folds(data, scheme):
     return [(tr, te) for tr, te in out if len(tr) >= 2 and len(te) >= 1]
 
 
+def coverage(data, effect):
+    """Eyes of ``data`` that have every signature of ``effect`` (all its variants), boolean.
+
+    Surface, operator and efficacy signatures come from ``surfaces.npz`` for every simulated
+    eye, equilibrium ones only from a ``signatures.json`` (:func:`skcornea.gap.data.load_run`),
+    so the effects of one diagnosis may be compared on different eyes.
+    """
+    keys = [k for k in effect.signature_keys() if k in data.signatures]
+    if not keys:
+        return np.zeros(data.n, bool)
+    return np.all([np.isfinite(data.signatures[k]) for k in keys], axis=0)
+
+
 def cross_validate(data, scheme="patient", effects=None):
     """Held-out predictions of every model under ``scheme``.
+
+    Each effect is fitted and tested on the eyes that have its signatures
+    (:func:`coverage`), inside the same patient-grouped folds as the baselines; ``selected``
+    chooses, in each fold, among the effects that cover every eye (so that the training sums
+    of squares it compares are over the same eyes).
 
     Parameters
     ----------
@@ -99,8 +117,10 @@ def cross_validate(data, scheme="patient", effects=None):
     -------
     dict
         ``tested`` (bool mask over the measured eyes), ``pred`` (model -> held-out predicted
-        Km, NaN where not tested), ``thetas`` (effect -> list of (theta, key) per fold),
-        ``selected`` (effect chosen per fold), ``data`` (the measured eyes).
+        Km, NaN where not tested or without the effect's signatures), ``thetas`` (effect ->
+        list of (theta, key) per fold), ``selected`` (effect chosen per fold),
+        ``coverage`` (effect -> bool mask of its eyes), ``candidates`` (the effects
+        ``selected`` chooses from), ``data`` (the measured eyes).
     """
     d = data.subset(data.measured)
     effects = _effects(d, effects)
@@ -109,6 +129,8 @@ def cross_validate(data, scheme="patient", effects=None):
     pred = {k: np.full(n, np.nan) for k in names}
     thetas = {e.name: [] for e in effects}
     bounds = {e.name: 0 for e in effects}
+    cover = {e.name: coverage(d, e) for e in effects}
+    candidates = [e.name for e in effects if cover[e.name].all()]
     chosen = []
     tested = np.zeros(n, bool)
     for tr, te in folds(d, scheme):
@@ -119,18 +141,22 @@ def cross_validate(data, scheme="patient", effects=None):
         pred["nomogram"][te] = fit_nomogram(train).predict(test)
         best = None
         for e in effects:
-            f = fit_effect(e, train)
+            m = cover[e.name]
+            tr_e, te_e = tr[m[tr]], te[m[te]]
+            if len(tr_e) < 2 or len(te_e) == 0:
+                continue
+            f = fit_effect(e, d.subset(tr_e))
             thetas[e.name].append((f.theta, f.key))
             bounds[e.name] += int(f.at_bound)
-            pred[e.name][te] = f.predict(test)
-            if best is None or f.sse_after < best[0].sse_after:
+            pred[e.name][te_e] = f.predict(d.subset(te_e))
+            if e.name in candidates and (best is None or f.sse_after < best[0].sse_after):
                 best = (f, e)
         if best is not None:
             pred["selected"][te] = best[0].predict(test)
             chosen.append(best[1].name)
     return {"scheme": scheme, "tested": tested, "pred": pred, "thetas": thetas,
             "selected": chosen, "data": d, "effects": [e.name for e in effects],
-            "at_bound": bounds}
+            "at_bound": bounds, "coverage": cover, "candidates": candidates}
 
 
 def _effects(d, effects):
@@ -215,22 +241,30 @@ def rank_effects(cvr, alpha=ALPHA):
                 "confounded_with_best": [], "selected_per_fold": cvr["selected"],
                 "selected_beats_nomogram": None, "bonferroni_m": len(cvr["effects"]),
                 "alpha": alpha}
-    meas = d.km_post_meas[t]
-    cl = d.patient[t]
-    err = {k: v[t] - meas for k, v in cvr["pred"].items() if np.isfinite(v[t]).all()}
-    e0 = err["simulation"]
+    meas = d.km_post_meas
+    e_all = {k: v - meas for k, v in cvr["pred"].items()}
+    e0_all = e_all["simulation"]
     models = {}
-    for k, e in err.items():
-        models[k] = {**_summ(e, cl), "vs_simulation": paired(e0, e, cl)}
-        if "nomogram" in err and k != "nomogram":
-            models[k]["vs_nomogram"] = paired(err["nomogram"], e, cl)
+    for k, e in e_all.items():
+        ok = t & np.isfinite(e)
+        if ok.sum() < 2:
+            continue
+        cl = d.patient[ok]
+        models[k] = {**_summ(e[ok], cl), "n": int(ok.sum()),
+                     "patients": int(len(np.unique(cl))),
+                     "vs_simulation": paired(e0_all[ok], e[ok], cl)}
+        if "nomogram" in e_all and k != "nomogram":
+            models[k]["vs_nomogram"] = paired(e_all["nomogram"][ok], e[ok], cl)
     m = max(len(cvr["effects"]), 1)
+    candidates = cvr.get("candidates", cvr["effects"])
     ranking = []
     for name in cvr["effects"]:
         if name not in models:
             continue
+        ok = t & np.isfinite(e_all[name])
         ps = models[name]["vs_simulation"]
-        cal = calibration_test(e0, cvr["pred"][name][t] - cvr["pred"]["simulation"][t], cl)
+        cal = calibration_test(e0_all[ok], cvr["pred"][name][ok] - cvr["pred"]["simulation"][ok],
+                               d.patient[ok])
         models[name]["calibration"] = cal
         th = [x[0] for x in cvr["thetas"][name]]
         keys = [x[1] for x in cvr["thetas"][name]]
@@ -242,7 +276,9 @@ def rank_effects(cvr, alpha=ALPHA):
                         "theta_median": float(np.median(th)), "theta_range": [min(th), max(th)],
                         "variant": max(set(keys), key=keys.count),
                         "folds_at_prior_bound": int(cvr["at_bound"][name]),
-                        "folds": len(th)})
+                        "folds": len(th), "n": models[name]["n"],
+                        "patients": models[name]["patients"],
+                        "all_eyes": name in candidates})
     ranking.sort(key=lambda r: -r["mse_reduction"])
     best = ranking[0] if ranking else None
     verdict = best["effect"] if best and best["significant"] else "none of the candidates"
@@ -266,7 +302,8 @@ def rank_effects(cvr, alpha=ALPHA):
         pn = models["selected"]["vs_nomogram"]
         beats = bool(pn["mse_reduction"] > 0 and pn["p_one_sided"] < alpha)
     return {"scheme": cvr["scheme"], "n_tested": int(t.sum()),
-            "patients_tested": int(len(np.unique(cl))), "models": models, "ranking": ranking,
+            "patients_tested": int(len(np.unique(d.patient[t]))), "models": models,
+            "ranking": ranking,
             "verdict": verdict, "confounded_with_best": conf,
             "selected_per_fold": cvr["selected"], "selected_beats_nomogram": beats,
             "bonferroni_m": m, "alpha": alpha}

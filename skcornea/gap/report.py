@@ -36,21 +36,30 @@ PAPER_POSTOP_ERROR_D = (0.40, 0.30)
 def diagnose_data(data, schemes=SCHEMES):
     """The diagnosis of a :class:`~skcornea.gap.data.GapData` (no files).
 
+    Every eye with a measured post-op Km enters the residual strata and the baselines; each
+    effect is fitted and scored on the eyes that have its signatures
+    (:func:`skcornea.gap.cv.coverage`; ``signature_coverage`` reports them).
+
     Returns
     -------
     dict
         ``where`` (:func:`skcornea.gap.residuals.where`), ``cv`` (scheme -> ranking,
         :func:`skcornea.gap.cv.rank_effects`), ``cv_raw`` (scheme -> held-out predictions),
-        ``n_measured``, ``has_signatures``.
+        ``n_measured``, ``has_signatures``, ``signature_coverage`` (effect -> ``n``,
+        ``patients``, ``eyes_without``).
     """
+    from skcornea.gap.cv import coverage
+    from skcornea.gap.effects import library
+
     d = data.subset(data.measured)
-    dropped = []
-    if d.signatures:  # effects are compared on the eyes that have every signature
-        ok = np.all([np.isfinite(v) for v in d.signatures.values()], axis=0)
-        dropped = [str(e) for e in d.eye[~ok]]
-        d = d.subset(ok)
+    cover = {}
+    for e in library():  # each effect is compared on the eyes that have its signatures
+        m = coverage(d, e)
+        if m.any():
+            cover[e.name] = {"n": int(m.sum()), "patients": int(len(np.unique(d.patient[m]))),
+                             "eyes_without": [str(x) for x in d.eye[~m]]}
     out = {"n_measured": int(d.n), "has_signatures": bool(d.signatures),
-           "dropped_without_signatures": dropped, "where": where(d), "cv": {}, "cv_raw": {}}
+           "signature_coverage": cover, "where": where(d), "cv": {}, "cv_raw": {}}
     for s in schemes:
         raw = cross_validate(d, s)
         out["cv_raw"][s] = raw
@@ -66,9 +75,8 @@ def _markdown(res, run_dir):
     w = res["where"]
     pm, psd = PAPER_POSTOP_ERROR_D
     lines = [f"# Sim-to-real gap report: `{run_dir}`", "",
-             f"{w['n']} eyes of {w['patients']} patients with a measured post-op Km"
-             + (f" (left out, no signatures: {', '.join(res['dropped_without_signatures'])})"
-                if res.get("dropped_without_signatures") else "") + ". Residual ="
+             f"{w['n']} eyes of {w['patients']} patients with a measured post-op Km."
+             " Residual ="
              " simulated - Pentacam. Standard errors are clustered by patient (CR1, t with"
              " G - 1 dof); p values are not corrected for multiplicity (Holm-adjusted p given).",
              "", "## Where", "",
@@ -89,6 +97,17 @@ def _markdown(res, run_dir):
               f" {loa['bias_slope_p']:.3g}); classical limits [{loa['classical'][0]:+.2f},"
               f" {loa['classical'][1]:+.2f}] D; the paper: {pm:+.2f} +- {psd:.2f} D.", ""]
     lines += ["## Which effect, and how far the gap shrinks (held-out)", ""]
+    cover = res.get("signature_coverage") or {}
+    partial = {k: v for k, v in cover.items() if v["n"] < w["n"]}
+    if cover:
+        lines += ["Each effect is fitted and scored on the eyes that have its signatures"
+                  " (surface, operator and efficacy effects from `surfaces.npz` of every eye;"
+                  " equilibrium effects only from a `signatures.json`): "
+                  + ", ".join(f"`{k}` {v['n']} eyes" for k, v in cover.items()) + "."
+                  + (" The `selected` model chooses only among the effects with every eye;"
+                     " " + ", ".join(f"`{k}`" for k in partial) + " are ranked on their own"
+                     " eyes against the simulation and the nomogram on the same eyes."
+                     if partial else ""), ""]
     cvp = res["cv"].get("patient")
     if cvp:
         ms = cvp["models"]
@@ -114,20 +133,22 @@ def _markdown(res, run_dir):
             continue
         lines += [f"### Scheme `{s}`: {r['n_tested']} held-out eyes, {r['patients_tested']}"
                   " patients", "",
-                  "| model | held-out mean [D] | SD | RMSE | MSE reduction vs simulation (SE) |"
-                  " one-sided p | closure | vs nomogram: MSE reduction (SE) |",
-                  "|---|---|---|---|---|---|---|---|"]
+                  "| model | eyes | held-out mean [D] | SD | RMSE | MSE reduction vs simulation"
+                  " (SE) | one-sided p | closure | vs nomogram: MSE reduction (SE) |",
+                  "|---|---|---|---|---|---|---|---|---|"]
         for name, m in r["models"].items():
             vs = m["vs_simulation"]
             vn = m.get("vs_nomogram")
-            lines.append(f"| {name} | {_fmt(m['mean'])} | {m['sd']:.2f} | {m['rmse']:.2f} |"
+            lines.append(f"| {name} | {m.get('n', '-')} | {_fmt(m['mean'])} | {m['sd']:.2f} |"
+                         f" {m['rmse']:.2f} |"
                          f" {vs['mse_reduction']:+.3f} ({vs['se']:.3f}) |"
                          f" {vs['p_one_sided']:.3g} | {vs['closure']:+.2f} |"
                          + (f" {vn['mse_reduction']:+.3f} ({vn['se']:.3f}) |" if vn else " - |"))
         lines += ["", "Ranking (by held-out MSE reduction; significant: MSE reduction > 0 and"
                   f" calibration p < {r['alpha']}/{r['bonferroni_m']}):", ""]
         for k, e in enumerate(r["ranking"], 1):
-            lines.append(f"{k}. `{e['effect']}` ({e['variant']}): theta median"
+            lines.append(f"{k}. `{e['effect']}` ({e['variant']}; {e['n']} eyes of"
+                         f" {e['patients']} patients): theta median"
                          f" {e['theta_median']:+.3g} (folds {e['theta_range'][0]:+.3g} ..."
                          f" {e['theta_range'][1]:+.3g}), MSE reduction {e['mse_reduction']:+.3f}"
                          f" +- {e['se']:.3f} (paired p = {e['p_one_sided']:.3g}), held-out"
