@@ -120,7 +120,7 @@ def newton_profile(model, options):
     (:meth:`skcornea.forms.scatter.Scatter.matrix` and ``vector``; with the numba kernel the
     volume part of T^T K T is fused into the kernel and counted as assembly) and takes the
     upper triangle for the SPD mode (:meth:`skcornea.model.Model.upper`); ``symmetry_check``
-    is the one |K - K^T| of :meth:`~skcornea.model.Model.is_symmetric`; ``analysis``,
+    is the one :math:`\\max |K - K^T|` of :meth:`~skcornea.model.Model.is_symmetric`; ``analysis``,
     ``factorization`` and ``solve`` are the linear solver's phases as it times them; ``other``
     is the rest of the Newton loop (line search, norms, the linear residual check K dq + R,
     bookkeeping).  The profiler adds its own
@@ -145,7 +145,8 @@ def newton_profile(model, options):
         prof.disable()
     st = pstats.Stats(prof)
     parts = {
-        "assembly": [("skcornea/model.py", "_internal"), ("forms/pressure.py", "follower_pressure")],
+        "assembly": [("skcornea/model.py", "_internal"),
+                     ("forms/pressure.py", "follower_pressure")],
         "reduction": [("forms/scatter.py", "matrix"), ("forms/scatter.py", "vector"),
                       ("skcornea/model.py", "upper")],
         "symmetry_check": [("skcornea/model.py", "is_symmetric")],
@@ -303,10 +304,12 @@ def _iteration_figures(result):
 
 def solver_configurations():
     """The PARDISO settings :func:`compare_solver_settings` alternates: MKL's defaults (as the
-    package used them before) and the package's defaults."""
+    package used them before), the package's defaults, and those with the mixed-precision
+    factorisation."""
     from skcornea.linsolve import MKL_DEFAULTS, PardisoSettings
 
-    return {"mkl-defaults": MKL_DEFAULTS, "default": PardisoSettings()}
+    return {"mkl-defaults": MKL_DEFAULTS, "default": PardisoSettings(),
+            "mixed": PardisoSettings(precision="mixed")}
 
 
 def compare_solver_settings(repeat=3, mesh_file=None, element_size=None, eye=None,
@@ -396,7 +399,8 @@ def compare_solver_settings(repeat=3, mesh_file=None, element_size=None, eye=Non
     answers = np.array([r["answer"] for r in runs])
     return {
         **case,
-        "configurations": {k: {"ordering": v.ordering, "refinement_steps": v.refinement_steps}
+        "configurations": {k: {"ordering": v.ordering, "refinement_steps": v.refinement_steps,
+                               "precision": v.precision}
                            for k, v in configs.items()},
         "repeat": repeat,
         "median": median,

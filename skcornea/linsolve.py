@@ -47,7 +47,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 __all__ = ["DirectSolver", "LinearSolverError", "PardisoSettings", "pardiso_settings",
-           "ORDERINGS"]
+           "ORDERINGS", "PRECISIONS"]
 
 log = logging.getLogger(__name__)
 
@@ -56,6 +56,12 @@ BACKENDS = ("auto", "pardiso", "scipy")
 ORDERINGS = {"nested-dissection": 2, "minimum-degree": 0, "parallel-nested-dissection": 3}
 """Fill-reducing orderings of PARDISO's analysis and their iparm[1] values: METIS nested
 dissection, multiple minimum degree, OpenMP-parallel nested dissection (MKL's default)."""
+
+PRECISIONS = ("double", "mixed")
+"""Arithmetic of the PARDISO factorisation (see :class:`PardisoSettings`)."""
+
+MAX_MIXED_STEPS = 30
+"""Most refinement steps of one mixed-precision solve (each contracts the residual >= 2x)."""
 
 MTYPE_SPD = 2
 MTYPE_UNSYMMETRIC = 11
@@ -71,6 +77,10 @@ _PARDISO_ERRORS = {
 
 class LinearSolverError(RuntimeError):
     """The linear system could not be factorised or solved."""
+
+
+class _RefinementStalled(LinearSolverError):
+    """The mixed-precision refinement stopped contracting (handled by DirectSolver)."""
 
 
 @dataclass(frozen=True)
@@ -92,10 +102,27 @@ class PardisoSettings:
         was (1.8e-12 against 1.7e-12 without).  Newton's convergence is decided on the nonlinear
         residual, and the SPD solves are checked on their linear residual
         (:func:`skcornea.newton.solve`).
+    precision : {"double", "mixed"}
+        ``"double"`` (default): factorisation and solves in float64.  ``"mixed"``: factorise in
+        single precision (iparm[27] = 1) and refine every solve in double precision,
+        :math:`x \\leftarrow x + \\tilde A^{-1}(b - A x)` with the single-precision factor
+        :math:`\\tilde A` and the float64 residual, until
+        :math:`\\|b - A x\\| \\le` ``mixed_rtol`` :math:`\\|b\\|` (Moler, J ACM 14, 1967;
+        Higham, Accuracy and Stability of Numerical Algorithms, 2002, ch. 12).  Each step
+        contracts the error by about cond(A) times the single-precision unit roundoff (6e-8),
+        so it needs cond(A) well below 1e7.  Where a step contracts the residual by less than
+        half, the solver factorises the matrix again in double precision and stays there.
+    mixed_rtol : float
+        Relative linear residual the mixed-precision refinement stops at (default 1e-10).  The
+        float64 factorisation reaches 1.7e-12 on dome15; the refinement stalls at about 2e-12
+        there (the rounding of the float64 residual), so a tolerance at that level would
+        always end in the fallback.
     """
 
     ordering: str = "nested-dissection"
     refinement_steps: int = 0
+    precision: str = "double"
+    mixed_rtol: float = 1e-10
 
     def __post_init__(self):
         if self.ordering not in ORDERINGS:
@@ -105,6 +132,12 @@ class PardisoSettings:
                 and 0 <= self.refinement_steps <= 100):
             raise ValueError(f"PardisoSettings.refinement_steps = {self.refinement_steps!r}:"
                              " must be an integer in [0, 100]")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"PardisoSettings.precision = {self.precision!r}: allowed"
+                             f" {PRECISIONS}")
+        if not (np.isfinite(self.mixed_rtol) and 0.0 < self.mixed_rtol < 1.0):
+            raise ValueError(f"PardisoSettings.mixed_rtol = {self.mixed_rtol!r}: must be in"
+                             " (0, 1)")
 
     def iparm(self, mtype):
         """The 64 iparm values for matrix type ``mtype`` (MKL's defaults changed as listed)."""
@@ -114,6 +147,7 @@ class PardisoSettings:
                            iparm.ctypes.data_as(ctypes.c_void_p))
         iparm[1] = ORDERINGS[self.ordering]
         iparm[7] = self.refinement_steps
+        iparm[27] = 1 if self.precision == "mixed" else 0
         iparm[34] = 1  # zero-based ia, ja: the CSR arrays are passed as they are
         return iparm
 
@@ -220,6 +254,10 @@ class _PardisoHandle:
         self.indptr = np.ascontiguousarray(A.indptr, dtype=np.int32)
         self.indices = np.ascontiguousarray(A.indices, dtype=np.int32)
         self.iparm = settings.iparm(mtype)
+        self.mixed = settings.precision == "mixed"
+        self.mixed_rtol = settings.mixed_rtol
+        self.matrix = None  # the float64 matrix of the last factorisation (mixed precision)
+        self.mixed_steps = 0
         self.pt = np.zeros(64, dtype=np.int64)
         self.perm = np.zeros(1, dtype=np.int32)
         self.data = None
@@ -255,20 +293,57 @@ class _PardisoHandle:
                                     f" error {err.value}, {what}")
 
     def analyse(self, data):
-        self._call(11, data)
+        """Symbolic analysis (phase 11); the unsymmetric mode's matching and scaling read the
+        values ``data`` (float64, converted to the factor's precision)."""
+        self._call(11, data.astype(np.float32) if self.mixed else data)
         self.analysed = True
 
     def factorize(self, data):
         """Numeric factorisation of the values ``data`` (contiguous float64, pattern order)."""
+        if self.mixed:
+            self.matrix = sp.csr_matrix((data, self.indices, self.indptr), shape=(self.n, self.n))
+            data = data.astype(np.float32)
         self.data = data  # also where a failed factorisation left memory to release
         self._call(22, data)
 
-    def solve(self, b):
-        """Solve with the factorisation; ``b`` of shape (n,) or (n, k), float64."""
-        b = np.asfortranarray(b, dtype=np.float64)
+    def _substitute(self, b):
+        """Forward and backward substitution with the factor (phase 33), in its precision."""
+        b = np.asfortranarray(b, dtype=self.data.dtype)
         x = np.zeros_like(b, order="F")
         self._call(33, self.data, b, x, nrhs=1 if b.ndim == 1 else b.shape[1])
         return x
+
+    def _product(self, x):
+        """A x in float64 (A symmetric from its upper triangle in SPD mode)."""
+        M = self.matrix
+        y = M @ x
+        if self.mtype == MTYPE_SPD:
+            diag = M.data[self.indptr[:-1]]
+            y += M.T @ x - (diag * x.T).T
+        return y
+
+    def solve(self, b):
+        """Solve with the factorisation; ``b`` of shape (n,) or (n, k), float64."""
+        if not self.mixed:
+            return self._substitute(b)
+        b = np.asarray(b, dtype=np.float64)
+        bnorm = np.linalg.norm(b, axis=0)
+        x = np.zeros_like(b)
+        r = b
+        previous = np.inf
+        self.mixed_steps = 0
+        for _ in range(MAX_MIXED_STEPS):
+            x = x + self._substitute(r).astype(np.float64)
+            self.mixed_steps += 1
+            r = b - self._product(x)
+            rel = float(np.max(np.linalg.norm(r, axis=0) / np.where(bnorm > 0, bnorm, 1.0)))
+            if rel <= self.mixed_rtol:
+                return x
+            if rel > 0.5 * previous:
+                break
+            previous = rel
+        raise _RefinementStalled(f"mixed-precision refinement stalled at relative residual"
+                                 f" {rel:.1e} after {self.mixed_steps} steps")
 
     @property
     def stats(self):
@@ -277,13 +352,16 @@ class _PardisoHandle:
         [13])."""
         return {"factor_nonzeros": int(self.iparm[17]), "factorization_mflop": int(self.iparm[18]),
                 "refinement_steps_done": int(self.iparm[6]),
-                "perturbed_pivots": int(self.iparm[13])}
+                "perturbed_pivots": int(self.iparm[13]),
+                "precision": "mixed" if self.mixed else "double",
+                "mixed_refinement_steps": self.mixed_steps}
 
     def release_factor(self):
         """Release the numeric factor (phase 0); the analysis is kept."""
         if self.data is not None:
             self._call(0, self.data)
             self.data = None
+            self.matrix = None
 
     def free(self):
         """Release all of PARDISO's memory of this instance (phase -1)."""
@@ -372,6 +450,16 @@ class DirectSolver:
             if other is not h:
                 other.release_factor()  # one factor in memory at a time
 
+    def _to_double_precision(self):
+        """Factorise the active matrix again in double precision, and the next ones too."""
+        from dataclasses import replace
+
+        h = self._active
+        A, mtype = h.matrix, h.mtype
+        self.settings = replace(self.settings, precision="double")
+        self._free(mtype)
+        self._pardiso_factorize(A, mtype)
+
     def _free(self, mtype):
         h = self._handles.pop(mtype, None)
         if self._active is h:
@@ -419,7 +507,12 @@ class DirectSolver:
         if self.backend == "pardiso":
             if self._active is None:
                 raise LinearSolverError("solve called before a successful factorize")
-            x = self._active.solve(b)
+            try:
+                x = self._active.solve(b)
+            except _RefinementStalled as err:
+                log.warning("%s: factorising in double precision from now on", err)
+                self._to_double_precision()
+                x = self._active.solve(b)
         else:
             if self._lu is None:
                 raise LinearSolverError("solve called before a successful factorize")

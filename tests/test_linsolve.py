@@ -195,11 +195,58 @@ def test_pardiso_bad_input_is_a_clear_error():
     assert s.stats["perturbed_pivots"] >= 1
 
 
+@needs_pardiso
+def test_mixed_precision_refines_to_its_tolerance():
+    A = spd(seed=12)
+    n = A.shape[0]
+    skew = sp.triu(A, 1) * 0.3
+    N = (A + skew - skew.T).tocsr()
+    B = np.random.default_rng(13).standard_normal((n, 2))
+    settings = PardisoSettings(precision="mixed", mixed_rtol=1e-12)
+    for M, sym in ((A, True), (N, False)):
+        s = DirectSolver("pardiso", settings=settings)
+        s.factorize(M, symmetric=sym)
+        x = s.solve(B[:, 0])
+        X = s.solve(B)
+        st = s.stats
+        print(f"\nmixed precision, mtype {st['mtype']}: {st['mixed_refinement_steps']} steps,"
+              f" relative residual {rel_residual(M, x, B[:, 0]):.1e}")
+        assert st["precision"] == "mixed" and st["mtype"] == (2 if sym else 11)
+        assert 2 <= st["mixed_refinement_steps"] < 10  # a single-precision factor needs steps
+        assert rel_residual(M, x, B[:, 0]) <= 1e-12
+        assert np.all(np.linalg.norm(M @ X - B, axis=0) <= 1e-12 * np.linalg.norm(B, axis=0))
+        s.release()
+
+
+@needs_pardiso
+def test_mixed_precision_falls_back_to_double_when_ill_conditioned(caplog):
+    """cond(A) = 1e9: single precision cannot refine; the solver factorises in float64."""
+    n = 40
+    rng = np.random.default_rng(14)
+    Q, _ = np.linalg.qr(rng.standard_normal((n, n)))
+    A = sp.csr_matrix((Q * np.logspace(0, -9, n)) @ Q.T)
+    A = ((A + A.T) * 0.5).tocsr()
+    b = rng.standard_normal(n)
+    s = DirectSolver("pardiso", settings=PardisoSettings(precision="mixed"))
+    s.factorize(A, symmetric=True)
+    with caplog.at_level("WARNING", logger="skcornea.linsolve"):
+        x = s.solve(b)
+    assert "double precision from now on" in caplog.text
+    assert s.stats["precision"] == "double" and s.settings.precision == "double"
+    assert rel_residual(A, x, b) < 1e-6
+    s.factorize(A, symmetric=True)  # the next factorisation stays in double precision
+    assert s.stats["precision"] == "double"
+
+
 def test_settings_validation():
     with pytest.raises(ValueError, match="ordering = 'amd'"):
         PardisoSettings(ordering="amd")
     with pytest.raises(ValueError, match=r"refinement_steps = -1: must be an integer in \[0, 100\]"):
         PardisoSettings(refinement_steps=-1)
+    with pytest.raises(ValueError, match="precision = 'half'"):
+        PardisoSettings(precision="half")
+    with pytest.raises(ValueError, match=r"mixed_rtol = 0.0: must be in \(0, 1\)"):
+        PardisoSettings(mixed_rtol=0.0)
     with pytest.raises(TypeError, match="settings must be a PardisoSettings"):
         DirectSolver("scipy", settings={"ordering": "metis"})
     with pytest.raises(TypeError, match="settings must be a PardisoSettings"):
