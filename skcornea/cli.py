@@ -9,9 +9,11 @@ or into ``--json FILE``::
     skcornea bench wiop [--iops 8,16,30] [--eye R13]
     skcornea simulate [--eye R13] [--out DIR] [--element-size H]
     skcornea cohort run [--eyes R01,R02,...] --out DIR [--quick] [--executor process|dask]
-    skcornea cohort report DIR
+                        [--gap-model FILE|default|none]
+    skcornea cohort report DIR [--gap-model FILE|default|none]
     skcornea gap diagnose RUN_DIR [--out DIR] [--benchmark FILE] [--json FILE]
     skcornea gap benchmark [--quick] [--run RUN_DIR] [--out DIR] [--json FILE]
+    skcornea gap fit RUN_DIR --out FILE [--no-cache] [--json FILE]
     skcornea alpins cohort [COHORT_DIR] [--convention correction|appendix|both] [--json FILE]
     skcornea tonometry simulate-set --out DIR --n N [--chunk K] [--seed S]
     skcornea tonometry train [--set FILE] [--out FILE]
@@ -122,7 +124,8 @@ def _cohort_run(args):
     run = run_cohort(args.eyes, args.out, executor=args.executor, scheduler=args.scheduler,
                      workers=args.workers, threads_per_worker=args.threads_per_worker,
                      quick=args.quick, element_size_mm=args.element_size,
-                     progress=not args.quiet, gap_signatures=args.gap_signatures)
+                     progress=not args.quiet, gap_signatures=args.gap_signatures,
+                     gap_model=args.gap_model)
     _emit(run.to_dict(), args.json)
     return 1 if run.failed else 0
 
@@ -130,10 +133,14 @@ def _cohort_run(args):
 def _cohort_report(args):
     from skcornea.report import write_report
 
-    path = write_report(args.run_dir, out_dir=args.out)
+    path = write_report(args.run_dir, out_dir=args.out, gap_model=args.gap_model)
     stats = json.loads((path.parent / "report.json").read_text(encoding="utf-8"))
     _emit({"report": str(path), **stats}, args.json)
     return 0
+
+
+_GAP_MODEL_HELP = ("gap model of km_post_pred_D in eyes.csv: 'default' (the one shipped with"
+                   " the package, see docs/gap.rst), a file of `skcornea gap fit`, or 'none'")
 
 
 def _add_cohort_parser(sub):
@@ -161,11 +168,15 @@ def _add_cohort_parser(sub):
     r.add_argument("--json", help="also write the JSON result to this file")
     r.add_argument("--gap-signatures", action="store_true",
                    help="also write each eye's gap-diagnosis signatures (signatures.json)")
+    r.add_argument("--gap-model", default="default", metavar="FILE|default|none",
+                   help=_GAP_MODEL_HELP)
     r.set_defaults(func=_cohort_run)
     p = csub.add_parser("report", help="write report.md and figures for a run folder")
     p.add_argument("run_dir", help="a folder written by `skcornea cohort run`")
     p.add_argument("--out", help="where to write the report (default: the run folder)")
     p.add_argument("--json", help="also write the JSON statistics to this file")
+    p.add_argument("--gap-model", default="default", metavar="FILE|default|none",
+                   help=_GAP_MODEL_HELP + " (also rewrites the run's tables, into --out)")
     p.set_defaults(func=_cohort_report)
 
 
@@ -222,6 +233,31 @@ def _gap_benchmark(args):
     return 0
 
 
+def _gap_fit(args):
+    _gap_threads()
+    from skcornea.gap.model import fit_model, write_model
+
+    content = fit_model(args.run_dir, cache=not args.no_cache)
+    path = write_model(content, args.out)
+    ho = content["held_out"]
+    lines = [f"gap model: {path}"]
+    for e in content["effects"]:
+        lines.append(f"  {e['name']} ({e['key']}): {e['parameter']} = {e['theta']:+.4g}"
+                     f" (unconstrained {e['theta_unconstrained']:+.4g} +- {e['theta_se']:.2g},"
+                     f" prior {e['prior']}){' AT THE PRIOR BOUND' if e['at_prior_bound'] else ''}"
+                     f", {e['n_eyes']} eyes")
+    if content["identity"]:
+        lines.append("  identity: the diagnosis found none of the candidates")
+    for k in ("simulation", "selected", "nomogram", "bias"):
+        if k in ho:
+            m = ho[k]
+            lines.append(f"  held-out (LOPO) {k:10s}: {m['mean']:+.2f} +- {m['sd']:.2f} D,"
+                         f" RMSE {m['rmse']:.2f} D ({m['n']} eyes)")
+    print("\n".join(lines), file=sys.stderr)
+    _emit(content, args.json)
+    return 0
+
+
 def _add_gap_parser(sub):
     g = sub.add_parser("gap", help="sim-to-real gap diagnosis (issue 11)")
     gsub = g.add_subparsers(dest="gap_command", required=True)
@@ -249,6 +285,18 @@ def _add_gap_parser(sub):
     b.add_argument("--out", help="also write benchmark.txt and benchmark.json here")
     b.add_argument("--json", help="also write the JSON result to this file")
     b.set_defaults(func=_gap_benchmark)
+    f = gsub.add_parser("fit", help="fit the gap model (the diagnosis' leave-one-patient-out"
+                        " verdict, or the identity) on the visible eyes of a run; JSON file",
+                        description="Fit the effect the diagnosis selects under"
+                        " leave-one-patient-out (none: the identity) on the visible eyes of a"
+                        " run folder and write the model file that `cohort run --gap-model`"
+                        " applies (km_post_pred_D).")
+    f.add_argument("run_dir", help="a folder written by `skcornea cohort run`")
+    f.add_argument("--out", required=True, help="the model file to write (JSON)")
+    f.add_argument("--no-cache", action="store_true", help="do not write the surface-only"
+                   " signature caches into the run folder (a read-only run)")
+    f.add_argument("--json", help="also write the JSON result to this file")
+    f.set_defaults(func=_gap_fit)
 
 
 def _alpins_cohort(args):

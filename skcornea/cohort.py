@@ -108,16 +108,20 @@ EYE_COLUMNS = (
     "elements", "nodes", "n_steps", "newton_iterations", "wall_s", "worker_threads",
     "km_pre_sim_D", "cyl_pre_sim_D", "axis_pre_sim_deg", "k1_pre_sim_D", "k2_pre_sim_D",
     "km_post_sim_D", "cyl_post_sim_D", "axis_post_sim_deg", "k1_post_sim_D", "k2_post_sim_D",
+    "km_post_pred_D", "gap_model",
     "km_pre_meas_D", "cyl_pre_meas_D", "axis_pre_meas_deg",
     "km_post_meas_D", "cyl_post_meas_D", "axis_post_meas_deg",
     "km_pre_paper_D", "cyl_pre_paper_D", "axis_pre_paper_deg",
     "km_post_paper_D", "cyl_post_paper_D", "axis_post_paper_deg",
-    "err_pre_sim_D", "err_post_sim_D", "err_pre_paper_D", "err_post_paper_D",
+    "err_pre_sim_D", "err_post_sim_D", "err_post_pred_D", "err_pre_paper_D", "err_post_paper_D",
     "rsb_stress_increase_pct", "rsb_strain_increase_pct",
 )
 """Columns of ``eyes.csv``.  ``*_sim`` are this package's values, ``*_meas`` the Pentacam
 values (post-op empty for the withheld eyes), ``*_paper`` the paper's FE values (Tables 10-11);
-``err_* = Km(model) - Km(Pentacam)``; ``cyl`` is K2 - K1 >= 0 along the flat ``axis``."""
+``err_* = Km(model) - Km(Pentacam)``; ``cyl`` is K2 - K1 >= 0 along the flat ``axis``.
+``km_post_pred_D`` is ``km_post_sim_D`` corrected by the gap model (:mod:`skcornea.gap.model`,
+its id in ``gap_model``; empty with ``gap_model="none"`` or where the eye lacks a signature the
+model needs)."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -178,6 +182,8 @@ class EyeTask:
     gap_signatures : bool
         Also write the gap diagnosis' per-eye signatures (``signatures.json``, see
         :mod:`skcornea.gap`).
+    gap_model : str
+        The gap model of ``km_post_pred_D`` (:func:`skcornea.gap.model.load_model`).
     """
 
     eye_id: str
@@ -186,6 +192,7 @@ class EyeTask:
     threads: int = 1
     executor: str = "process"
     gap_signatures: bool = False
+    gap_model: str = "default"
 
 
 @dataclass(frozen=True)
@@ -334,7 +341,8 @@ def simulate_task(task):
 
         with _mkl_thread_budget(task.threads):
             summary = simulate_eye(task.eye_id, out_dir=str(eye_dir), options=task.options,
-                                   gap_signatures=task.gap_signatures)
+                                   gap_signatures=task.gap_signatures,
+                                   gap_model=task.gap_model)
         return {"eye": task.eye_id, "ok": True, "summary": summary, "error": None,
                 "traceback": None, "seconds": time.perf_counter() - t0, "worker": worker}
     except Exception as exc:  # noqa: BLE001 -- a failed eye must not stop the others
@@ -519,7 +527,7 @@ def _run_dask(tasks, workers, threads, scheduler):
 
 def run_cohort(eye_ids=None, out_dir="cohort-run", options=None, executor="process",
                scheduler=None, workers=None, threads_per_worker=1, quick=False, *,
-               element_size_mm=None, progress=True, gap_signatures=False):
+               element_size_mm=None, progress=True, gap_signatures=False, gap_model="default"):
     """Simulate cohort eyes, one folder per eye, and write the run's tables.
 
     Parameters
@@ -550,6 +558,10 @@ def run_cohort(eye_ids=None, out_dir="cohort-run", options=None, executor="proce
     gap_signatures : bool
         Also compute each eye's gap-diagnosis signatures from its converged post-op state
         (a few linear solves per eye; see :mod:`skcornea.gap`).
+    gap_model : str or path
+        The gap model of ``km_post_pred_D`` (:func:`skcornea.gap.model.load_model`):
+        ``"default"`` (shipped with the package), a model file of ``skcornea gap fit``, or
+        ``"none"``.
 
     Returns
     -------
@@ -576,6 +588,10 @@ def run_cohort(eye_ids=None, out_dir="cohort-run", options=None, executor="proce
                          f"got executor = {executor!r}")
     ids = _check_ids(eye_ids, quick)
     opts = resolve_options(options, element_size_mm, quick)
+    from skcornea.gap.model import load_model
+
+    model = load_model(gap_model)  # a bad model file fails here, before any eye runs
+    gap_model = "none" if model is None else model.source
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
 
@@ -583,8 +599,8 @@ def run_cohort(eye_ids=None, out_dir="cohort-run", options=None, executor="proce
     todo = [e for e in ids if e not in done]
     n_workers = int(workers) if workers is not None else _default_workers(len(todo), threads)
     _manifest(out, ids, opts, quick, executor, n_workers, threads)
-    tasks = [EyeTask(e, str(_eye_dir(out, e)), opts, threads, executor, bool(gap_signatures))
-             for e in todo]
+    tasks = [EyeTask(e, str(_eye_dir(out, e)), opts, threads, executor, bool(gap_signatures),
+                     gap_model) for e in todo]
     if done:
         log.info("resuming %s: %d eyes done, %d to run", out, len(done), len(todo))
 
@@ -613,12 +629,12 @@ def run_cohort(eye_ids=None, out_dir="cohort-run", options=None, executor="proce
                 if progress:
                     bar.write(line, file=sys.stderr)
                 bar.update(1)
-                write_tables(out)
+                write_tables(out, model)
     finally:
         if results is not None:
             results.close()          # stops the workers if we leave early
         bar.close()
-    tables = write_tables(out)
+    tables = write_tables(out, model)
     order = {e: i for i, e in enumerate(ids)}
     run = CohortRun(out_dir=out, eye_ids=ids,
                     computed=tuple(sorted(computed, key=order.__getitem__)), skipped=done,
@@ -673,10 +689,17 @@ def _eye_state(out_dir, eye_id):
     return summary, error, task
 
 
-def eye_rows(out_dir):
-    """One dict per eye of a run folder, keys :data:`EYE_COLUMNS` (missing values None)."""
-    from skcornea.cohort_data import load_eye
+def eye_rows(out_dir, gap_model="default"):
+    """One dict per eye of a run folder, keys :data:`EYE_COLUMNS` (missing values None).
 
+    ``gap_model`` (:func:`skcornea.gap.model.load_model`) gives ``km_post_pred_D``: the
+    prediction stored in an eye's ``summary.json`` when it is of this model, else computed
+    from the eye folder (``signatures.json`` or the cached surface signatures).
+    """
+    from skcornea.cohort_data import load_eye
+    from skcornea.gap.model import load_model, predict_from_folder
+
+    model = load_model(gap_model)
     rows = []
     for eye_id in _run_eyes(out_dir):
         eye = load_eye(eye_id)
@@ -719,6 +742,12 @@ def eye_rows(out_dir):
             if status == STATUS_COMPLETE:
                 row["rsb_stress_increase_pct"] = rsb.get("stress_increase_percent")
                 row["rsb_strain_increase_pct"] = rsb.get("strain_increase_percent")
+            if status == STATUS_COMPLETE and model is not None:
+                pred = predict_from_folder(model, _eye_dir(out_dir, eye_id), eye,
+                                           (summary.get("gap") or {}).get("prediction"))
+                row["gap_model"] = model.model_id
+                if pred["correction_km_D"] is not None:
+                    row["km_post_pred_D"] = row["km_post_sim_D"] + pred["correction_km_D"]
         elif error is not None:
             row.update({"status": STATUS_FAILED, "error": error.get("error"),
                         "wall_s": error.get("seconds")})
@@ -726,6 +755,8 @@ def eye_rows(out_dir):
             row["status"] = STATUS_PENDING
         if task is not None:
             row["worker_threads"] = task.get("worker", {}).get("threads")
+        m, s = row["km_post_meas_D"], row["km_post_pred_D"]
+        row["err_post_pred_D"] = None if m is None or s is None else s - m
         for tag in ("pre", "post"):
             for src in ("sim", "paper"):
                 m, s = row[f"km_{tag}_meas_D"], row[f"km_{tag}_{src}_D"]
@@ -792,8 +823,11 @@ def _csv_text(rows, columns):
     return buf.getvalue()
 
 
-def write_tables(out_dir):
+def write_tables(out_dir, gap_model="default", dest=None):
     """(Re)write ``steps.csv``/``steps.json`` and ``eyes.csv``/``eyes.json`` of a run, atomically.
+
+    ``gap_model``: the model of ``km_post_pred_D`` (:func:`eye_rows`); ``dest``: where to write
+    the tables (default: the run folder).
 
     Returns
     -------
@@ -802,13 +836,15 @@ def write_tables(out_dir):
     from skcornea.io import atomic_write, write_json
 
     out = Path(out_dir)
+    to = out if dest is None else Path(dest)
+    to.mkdir(parents=True, exist_ok=True)
     paths = {}
     for name, rows, cols in (("steps", step_rows(out), STEP_COLUMNS),
-                             ("eyes", eye_rows(out), EYE_COLUMNS)):
-        atomic_write(out / f"{name}.csv", _csv_text(rows, cols))
-        write_json(out / f"{name}.json", {"columns": list(cols), "rows": rows})
-        paths[f"{name}_csv"] = out / f"{name}.csv"
-        paths[f"{name}_json"] = out / f"{name}.json"
+                             ("eyes", eye_rows(out, gap_model), EYE_COLUMNS)):
+        atomic_write(to / f"{name}.csv", _csv_text(rows, cols))
+        write_json(to / f"{name}.json", {"columns": list(cols), "rows": rows})
+        paths[f"{name}_csv"] = to / f"{name}.csv"
+        paths[f"{name}_json"] = to / f"{name}.json"
     return paths
 
 

@@ -46,6 +46,7 @@ from skcornea.cohort import (
     STATUS_PENDING,
     STATUS_PREOP_ONLY,
     eye_rows,
+    write_tables,
 )
 
 __all__ = [
@@ -139,6 +140,10 @@ def _error_stats(rows):
             "postop_paper_same_eyes": _msd_dict([r["err_post_paper_D"] for r in post
                                                  if _has(r, "err_post_paper_D")]),
             "postop_paper_run_eyes": _msd_dict([r["err_post_paper_D"] for r in paper_post_all]),
+            "postop_pred": _msd_dict([r["err_post_pred_D"] for r in post
+                                      if _has(r, "err_post_pred_D")]),
+            "postop_sim_pred_eyes": _msd_dict([r["err_post_sim_D"] for r in post
+                                               if _has(r, "err_post_pred_D")]),
         })
     return stats
 
@@ -480,7 +485,28 @@ def _keratometry_tables(rows, tag):
     return "\n\n".join(out) if out else "_No eyes._"
 
 
-def _markdown(rows, stats, figs, run_dir, run_info):
+def _gap_model_markdown(rows, stats, model):
+    """The Km errors with the gap model's correction (``km_post_pred_D``), if any."""
+    if model is None or not any(s["postop_pred"]["n"] for s in stats["errors"]):
+        return []
+    fitted = set(model.content.get("fitted_on", {}).get("eyes", []))
+    used = [r["eye"] for r in rows if _has(r, "err_post_pred_D")]
+    inside = [e for e in used if e in fitted]
+    what = ("the identity (no effect)" if model.identity else
+            ", ".join(f"`{e.name}` ({e.key}) = {e.theta:+.4g}" for e in model.effects))
+    body = [[s["group"], _ms(s["postop_sim_pred_eyes"]), _ms(s["postop_pred"])]
+            for s in stats["errors"] if s["postop_pred"]["n"]]
+    return ["## Post-op Km with the gap model (`km_post_pred_D`)", "",
+            f"Gap model `{model.model_id}` ({model.source}): {what}.  Km(model) - Km(Pentacam)"
+            " [D] before and after its correction, on the eyes with both values.  "
+            + (f"**In-sample:** {len(inside)} of these {len(used)} eyes are among the eyes the"
+               " model was fitted on, so this is not a held-out figure (the held-out evidence"
+               " is in the model file and `docs/gap.rst`)." if inside else
+               "None of these eyes was used to fit the model."), "",
+            _table(["Group", "post-op skcornea", "post-op skcornea + gap model"], body), ""]
+
+
+def _markdown(rows, stats, figs, run_dir, run_info, gap_model=None):
     rel = {k: f"figures/{v.name}" for k, v in figs.items()}
     n = len(rows)
     by_status = {s: [r["eye"] for r in rows if r["status"] == s]
@@ -549,6 +575,7 @@ def _markdown(rows, stats, figs, run_dir, run_info):
            "spherical equivalent.", "",
            _table(["Group", "pre-op skcornea", "pre-op paper FE", "post-op skcornea",
                    "post-op paper FE (same eyes)", "post-op paper FE (run eyes)"], body), ""]
+    md += _gap_model_markdown(rows, stats, gap_model)
 
     # Alpins
     al = stats["alpins"]
@@ -632,8 +659,9 @@ def _fig8_markdown(run, rows, fig_dir):
     return md
 
 
-def write_report(run_dir, out_dir=None):
-    """Write ``report.md``, ``report.json`` and ``figures/*.png`` for a cohort run folder.
+def write_report(run_dir, out_dir=None, gap_model="default"):
+    """Write ``report.md``, ``report.json`` and ``figures/*.png`` for a cohort run folder, and
+    its tables (``eyes.csv`` with ``km_post_pred_D`` of ``gap_model``, ``steps.csv``).
 
     Parameters
     ----------
@@ -641,6 +669,9 @@ def write_report(run_dir, out_dir=None):
         A folder written by :func:`skcornea.cohort.run_cohort`.
     out_dir : path, optional
         Where to write (default: ``run_dir``).
+    gap_model : str, path or GapModel
+        The gap model of ``km_post_pred_D`` (:func:`skcornea.gap.model.load_model`;
+        ``"none"``: no correction).
 
     Returns
     -------
@@ -659,11 +690,15 @@ def write_report(run_dir, out_dir=None):
     run_info = {}
     if (run / "run.json").is_file():
         run_info = json.loads((run / "run.json").read_text(encoding="utf-8"))
-    rows = eye_rows(run)
+    from skcornea.gap.model import load_model
+
+    model = load_model(gap_model)
+    rows = eye_rows(run, model)
+    write_tables(run, model, dest=out)
     stats = _statistics(rows)
     figs = _figures(rows, out / "figures")
     stats["figures"] = {k: str(v) for k, v in figs.items()}
     write_json(out / "report.json", stats)
     path = out / "report.md"
-    atomic_write(path, _markdown(rows, stats, figs, run, run_info) + "\n")
+    atomic_write(path, _markdown(rows, stats, figs, run, run_info, model) + "\n")
     return path

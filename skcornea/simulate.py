@@ -72,7 +72,7 @@ def _stats(model, fields, elements):
 
 
 def simulate_eye(eye, out_dir=None, options=None, element_size_mm=None, progress=False,
-                 rsb_radius_mm=None, pictures=True, gap_signatures=False):
+                 rsb_radius_mm=None, pictures=True, gap_signatures=False, gap_model="default"):
     """Simulate one eye (pre-operative state and, where implemented, its surgery).
 
     Parameters
@@ -92,6 +92,10 @@ def simulate_eye(eye, out_dir=None, options=None, element_size_mm=None, progress
     gap_signatures : bool
         Also write the gap diagnosis' per-eye signatures ``signatures.json``
         (:mod:`skcornea.gap.hook`; ``surfaces.npz`` is written whenever ``out_dir`` is given).
+    gap_model : str, path or None
+        The gap model whose corrected post-op Km is recorded as ``gap.km_post_pred_D``
+        (:mod:`skcornea.gap.model`: ``"default"`` the shipped one, a model file, or
+        ``"none"``); with ``out_dir`` only.
 
     Returns
     -------
@@ -196,9 +200,16 @@ def simulate_eye(eye, out_dir=None, options=None, element_size_mm=None, progress
 
         gap = write_eye_outputs(out_dir, eye, (*states[0][:2], optical[0], states[0][2]),
                                 (*states[-1][:2], optical[-1], states[-1][2]),
-                                signatures=gap_signatures)
+                                signatures=gap_signatures, gap_model=gap_model)
         files += gap["files"]
         summary["gap"] = {"seconds": gap["seconds"], "error": gap["error"]}
+        pred = gap["prediction"]
+        if pred is not None:
+            dk = pred["correction_km_D"]
+            summary["gap"]["prediction"] = pred
+            summary["gap"]["km_post_pred_D"] = (
+                None if dk is None or not implemented
+                else summary["steps"][-1]["keratometry"]["km_d"] + dk)
         summary["files"] = files + ["summary.json"]
     summary["wall_s"] = time.perf_counter() - t0
     if out_dir is not None:

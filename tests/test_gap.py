@@ -531,3 +531,137 @@ def test_surrogate_laws_round_trip():
         assert laws[p]["delta_per_se"][0] == pytest.approx(ref["delta_per_se"][0], abs=1e-3)
         assert laws[p]["softening_per_dk"] == pytest.approx(ref["softening_per_dk"], abs=1e-3)
         assert laws[p]["iop_change"] == pytest.approx(ref["iop_change"], abs=1e-3)
+
+
+# ---------------------------------------------------------------------------- the shipped model
+
+def test_fit_model_recovers_planted_efficacy_and_records_its_provenance(tmp_path):
+    from skcornea.cohort_data import load_eye
+    from skcornea.gap import model as gm
+    from skcornea.gap.data import load_run
+
+    run = _fake_run(tmp_path / "run", n_eyes=30, theta=0.1, seed=3)
+    content = gm.fit_model(run)
+    assert content["selection"]["verdict"] == "treatment_efficacy" and not content["identity"]
+    (e,) = content["effects"]
+    assert e["name"] == e["key"] == "treatment_efficacy" and not e["at_prior_bound"]
+    # the unconstrained least-squares estimate by hand: theta = -sum(r s) / sum(s^2)
+    d = load_run(run)
+    s, r = d.signatures["treatment_efficacy"], d.residual
+    assert e["theta_unconstrained"] == pytest.approx(-np.dot(r, s) / np.dot(s, s), rel=1e-12)
+    assert e["theta"] == pytest.approx(e["theta_unconstrained"], rel=1e-12)  # inside the prior
+    assert abs(e["theta"] - 0.1) < 3 * e["theta_se"] and 0 < e["theta_se"] < 0.05
+    assert content["fitted_on"]["n_eyes"] == 30
+    assert all(load_eye(x).postop_keratometry is not None for x in content["fitted_on"]["eyes"])
+    assert "not used" in content["nomogram_baseline"]["flag"]
+    ho = content["held_out"]
+    assert ho["selected"]["rmse"] < ho["simulation"]["rmse"] and ho["nomogram"]["n"] == 30
+    path = gm.write_model(content, tmp_path / "model.json")
+    m = gm.load_model(path)
+    assert [x.name for x in m.effects] == ["treatment_efficacy"] and not m.needs_equilibrium
+    p = gm.predict_from_signatures(m, {"treatment_efficacy": {"km_D": -2.0}})
+    assert p["correction_km_D"] == pytest.approx(-2.0 * e["theta"], rel=1e-12)
+    p = gm.predict_from_signatures(m, {"treatment_efficacy": {"km_D": -2.0,
+                                                              "km_curvature_D": 0.5}})
+    assert p["correction_km_D"] == pytest.approx(-2.0 * e["theta"] + 0.5 * e["theta"]**2)
+    assert gm.predict_from_signatures(m, {})["correction_km_D"] is None
+
+
+def test_fit_model_is_the_identity_without_a_significant_effect(tmp_path, capsys):
+    from skcornea.cli import main
+    from skcornea.gap import model as gm
+
+    run = _fake_run(tmp_path / "run", n_eyes=20, theta=0.0, seed=5)
+    assert main(["-q", "gap", "fit", str(run), "--out", str(tmp_path / "m.json")]) == 0
+    content = json.loads(capsys.readouterr().out)
+    assert content["selection"]["verdict"] == "none of the candidates"
+    assert content["identity"] and content["effects"] == []
+    m = gm.load_model(tmp_path / "m.json")
+    assert m.identity
+    assert gm.predict_from_signatures(m, {})["correction_km_D"] == 0.0
+
+
+def test_load_model_rejects_bad_files(tmp_path):
+    from skcornea.gap import model as gm
+
+    assert gm.load_model("none") is None and gm.load_model(None) is None
+    good = {"format": gm.MODEL_FORMAT, "format_version": gm.FORMAT_VERSION,
+            "effects": [{"name": "treatment_efficacy", "key": "treatment_efficacy",
+                         "theta": 0.1, "theta_se": 0.02}]}
+    p = tmp_path / "m.json"
+    p.write_text(json.dumps(good))
+    assert gm.load_model(p).effects[0].theta == 0.1
+    for change, needle in (({"format": "other"}, "format"),
+                           ({"format_version": 99}, "format_version"),
+                           ({"effects": [{**good["effects"][0], "theta": 0.4}]}, "theta = 0.4"),
+                           ({"effects": [{**good["effects"][0], "key": "x@1"}]}, "key")):
+        p.write_text(json.dumps({**good, **change}))
+        with pytest.raises(ValueError, match=needle):
+            gm.load_model(p)
+    with pytest.raises(ValueError, match="no such file"):
+        gm.load_model(tmp_path / "missing.json")
+
+
+def test_shipped_model_is_fitted_on_visible_eyes_and_packaged():
+    import tomllib
+    from pathlib import Path
+
+    from skcornea.cohort_data import load_eye
+    from skcornea.gap.model import load_model
+
+    m = load_model("default")
+    c = m.content
+    eyes = c["fitted_on"]["eyes"]
+    assert eyes and all(load_eye(e).postop_keratometry is not None for e in eyes)
+    assert c["mesh_options"] and c["skcornea_version"]
+    assert c["identity"] == (not m.effects)
+    for e in m.effects:
+        assert e.key in get_effect(e.name).signature_keys()
+    assert {"simulation", "nomogram"} <= set(c["held_out"])
+    root = Path(__file__).resolve().parents[1]
+    data = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]
+    assert "gap_model.json" in data["package-data"]["skcornea.gap"]
+
+
+def test_cohort_run_writes_km_post_pred_and_report_recomputes_it(tmp_path, capsys):
+    """One quick PRK eye through the cohort worker with an efficacy model file: km_post_pred_D
+    = km_post_sim_D + theta (K_post - K_pre); `cohort report` post hoc with 'none' leaves it
+    empty and with the shipped model recomputes it from the eye folder."""
+    import csv
+
+    from skcornea.cli import main
+    from skcornea.cohort import run_cohort
+    from skcornea.gap import model as gm
+
+    def row(path):
+        with open(path, newline="") as fh:
+            return next(r for r in csv.DictReader(fh) if r["eye"] == "R01")
+
+    other = tmp_path / "other.json"
+    other.write_text(json.dumps({"format": gm.MODEL_FORMAT, "format_version": gm.FORMAT_VERSION,
+                                 "effects": [{"name": "treatment_efficacy",
+                                              "key": "treatment_efficacy", "theta": -0.1}]}))
+    out = tmp_path / "run"
+    run_cohort(["R01"], out, quick=True, workers=1, progress=False, gap_model=str(other))
+    r = row(out / "eyes.csv")
+    sim, pre = float(r["km_post_sim_D"]), float(r["km_pre_sim_D"])
+    summary = json.loads((out / "eyes" / "R01" / "summary.json").read_text())
+    assert summary["gap"]["prediction"]["model_id"] == gm.load_model(other).model_id
+    assert r["gap_model"] == gm.load_model(other).model_id
+    assert float(r["km_post_pred_D"]) == pytest.approx(sim - 0.1 * (sim - pre), abs=1e-9)
+    assert summary["gap"]["km_post_pred_D"] == pytest.approx(float(r["km_post_pred_D"]))
+    assert float(r["err_post_pred_D"]) == pytest.approx(
+        float(r["km_post_pred_D"]) - float(r["km_post_meas_D"]), abs=1e-12)
+
+    assert main(["-q", "cohort", "report", str(out), "--gap-model", "none"]) == 0
+    r = row(out / "eyes.csv")
+    assert r["km_post_pred_D"] == r["gap_model"] == "" and r["km_post_sim_D"]
+    assert main(["-q", "cohort", "report", str(out)]) == 0  # the shipped model, post hoc
+    capsys.readouterr()
+    shipped = gm.load_model("default")
+    r = row(out / "eyes.csv")
+    assert r["gap_model"] == shipped.model_id
+    if all(e.name == "treatment_efficacy" for e in shipped.effects):  # also the identity
+        theta = sum(e.theta for e in shipped.effects)
+        assert float(r["km_post_pred_D"]) == pytest.approx(sim + theta * (sim - pre), abs=1e-9)
+    assert "Post-op Km with the gap model" in (out / "report.md").read_text()

@@ -11,6 +11,7 @@ Modules (one concept each):
 - :mod:`skcornea.gap.hook`: ``surfaces.npz`` / ``signatures.json`` from ``simulate_eye``;
 - :mod:`skcornea.gap.fit`: bounded least-squares fits of effects and the empirical baseline;
 - :mod:`skcornea.gap.cv`: grouped cross-validation, paired held-out comparison, ranking;
+- :mod:`skcornea.gap.model`: the shipped gap model (``skcornea gap fit``, ``km_post_pred_D``);
 - :mod:`skcornea.gap.synthetic`: the synthetic twin benchmark;
 - :mod:`skcornea.gap.report`: ``skcornea gap diagnose`` (Markdown, figures, JSON).
 """

@@ -181,14 +181,14 @@ def _library_key(effects):
     return [[e.name, e.kind, list(e.variants), e.step, list(e.procedures)] for e in effects]
 
 
-def _eye_signatures(eye_dir, eye, recompute_surface=True):
+def _eye_signatures(eye_dir, eye, recompute_surface=True, cache=True):
     """Signature dict of one eye folder: ``signatures.json``, else the surface/efficacy
     signatures from ``surfaces.npz``.
 
     The latter are cached in :data:`SURFACE_CACHE_FILE` next to ``surfaces.npz`` with the
     SHA-256 of ``surfaces.npz`` and the effects' definitions; a cache that does not match
     both (a re-simulated eye, a changed library) is recomputed.  A folder that cannot be
-    written is read without caching.
+    written is read without caching; ``cache=False`` neither reads nor writes it.
     """
     from skcornea.gap import signatures as S
     from skcornea.gap.effects import library
@@ -201,12 +201,12 @@ def _eye_signatures(eye_dir, eye, recompute_surface=True):
         return None
     digest = _sha256(npz)
     effects = [e for e in library() if e.kind != "equilibrium"]
-    cache = eye_dir / SURFACE_CACHE_FILE
-    if cache.is_file():
+    path = eye_dir / SURFACE_CACHE_FILE
+    if cache and path.is_file():
         try:
-            c = S.read_signatures(cache)
+            c = S.read_signatures(path)
         except (ValueError, OSError) as exc:
-            log.warning("%s: unreadable cache (%s), recomputing", cache, exc)
+            log.warning("%s: unreadable cache (%s), recomputing", path, exc)
         else:
             if c.get("surfaces_sha256") == digest and c.get("library") == _library_key(effects):
                 return c
@@ -215,14 +215,15 @@ def _eye_signatures(eye_dir, eye, recompute_surface=True):
     content["source"] = "surfaces.npz (no equilibrium effects)"
     content["library"] = _library_key(effects)
     content["surfaces_sha256"] = digest
-    try:
-        S.write_signatures(cache, content)
-    except OSError as exc:
-        log.info("%s: cache not written (%s)", cache, exc)
+    if cache:
+        try:
+            S.write_signatures(path, content)
+        except OSError as exc:
+            log.info("%s: cache not written (%s)", path, exc)
     return content
 
 
-def load_run(run_dir, require_signatures=False):
+def load_run(run_dir, require_signatures=False, cache=True):
     """The :class:`GapData` of a cohort run folder (complete eyes only).
 
     Parameters
@@ -231,6 +232,9 @@ def load_run(run_dir, require_signatures=False):
         A folder of :func:`skcornea.cohort.run_cohort` (``eyes.json``, ``eyes/<id>/``).
     require_signatures : bool
         Raise if an eye has neither ``signatures.json`` nor ``surfaces.npz``.
+    cache : bool
+        Read and write the surface-only signature cache (:data:`SURFACE_CACHE_FILE`) in the
+        eye folders; False leaves the run folder untouched.
     """
     from skcornea.cohort import read_table
     from skcornea.cohort_data import load_eye
@@ -264,7 +268,7 @@ def load_run(run_dir, require_signatures=False):
         cov["flap_cap_um"].append(float(eye.plan.interface_thickness_um))
         cov["c10_kPa"].append(_f(r["c10_kPa"]))
         cov["wiop_mmHg"].append(_f(r["wiop_mmHg"]))
-        s = _eye_signatures(run / "eyes" / r["eye"], eye)
+        s = _eye_signatures(run / "eyes" / r["eye"], eye, cache=cache)
         if s is None and require_signatures:
             raise ValueError(f"{run / 'eyes' / r['eye']}: no signatures.json or surfaces.npz "
                              "(re-run the eye with simulate_eye(..., gap_signatures=True))")

@@ -9,7 +9,10 @@ without them):
   a few hundred kB; enough for the surface, operator and efficacy signatures later;
 - with ``signatures=True`` also ``signatures.json``: every library effect's signature,
   including the tangent-linear equilibrium ones that need the converged state
-  (:func:`skcornea.gap.signatures.eye_signatures`; a few seconds to a minute per eye).
+  (:func:`skcornea.gap.signatures.eye_signatures`; a few seconds to a minute per eye);
+- with a gap model (:mod:`skcornea.gap.model`), its correction of the post-op Km, which
+  ``simulate_eye`` records in ``summary.json`` (``gap.prediction``) and the cohort tables
+  turn into ``km_post_pred_D``.
 
 A failure here is logged and recorded in the returned dict, never raised: the diagnosis must
 not cost the simulation.
@@ -29,8 +32,10 @@ SURFACES_FILE = "surfaces.npz"
 SIGNATURES_FILE = "signatures.json"
 
 
-def write_eye_outputs(out_dir, eye, pre_state, post_state, signatures=False):
-    """Write ``surfaces.npz`` (and ``signatures.json``) into ``out_dir``.
+def write_eye_outputs(out_dir, eye, pre_state, post_state, signatures=False,
+                      gap_model=None):
+    """Write ``surfaces.npz`` (and ``signatures.json``) into ``out_dir``, and the gap model's
+    correction of the post-op Km.
 
     Parameters
     ----------
@@ -42,29 +47,43 @@ def write_eye_outputs(out_dir, eye, pre_state, post_state, signatures=False):
         (model, u, surface, elements) of the final state.
     signatures : bool
         Also compute and write the signatures.
+    gap_model : str, path or GapModel, optional
+        The gap model whose correction is computed (:func:`skcornea.gap.model.load_model`;
+        None or ``"none"``: no correction).  Its surface and efficacy signatures come from
+        the surfaces; an equilibrium effect needs ``signatures=True``.
 
     Returns
     -------
     dict
-        ``files`` written, ``seconds``, and ``error`` (None when all went well).
+        ``files`` written, ``seconds``, ``error`` (None when all went well) and
+        ``prediction`` (:func:`skcornea.gap.model.predict_from_signatures`, or None).
     """
     from skcornea.gap import signatures as sig
+    from skcornea.gap.model import load_model, predict_from_surfaces
 
     t0 = time.perf_counter()
-    files, error = [], None
+    files, error, prediction = [], None, None
     try:
         pre = sig.anterior_surface(*pre_state)
         post = sig.anterior_surface(*post_state)
         sig.save_surfaces(os.path.join(out_dir, SURFACES_FILE), pre, post, eye=eye.eye_id,
                           pre_surface=pre_state[2], post_surface=post_state[2])
         files.append(SURFACES_FILE)
-        if signatures and eye.plan is not None and post_state[0] is not pre_state[0]:
-            surfaces = {"pre": pre, "post": post}
+        surfaces = {"pre": pre, "post": post}
+        content = None
+        operated = eye.plan is not None and post_state[0] is not pre_state[0]
+        if signatures and operated:
             content = sig.eye_signatures(eye, *post_state, surfaces)
             content["seconds"] = time.perf_counter() - t0
             sig.write_signatures(os.path.join(out_dir, SIGNATURES_FILE), content)
             files.append(SIGNATURES_FILE)
+        model = load_model(gap_model)
+        if model is not None and operated:
+            prediction = predict_from_surfaces(
+                model, eye.eye_id, eye.plan.procedure.value, surfaces,
+                None if content is None else content["signatures"])
     except Exception as exc:  # noqa: BLE001 -- never fail the simulation
         error = f"{type(exc).__name__}: {exc}"
         log.warning("%s: gap outputs failed: %s", eye.eye_id, error)
-    return {"files": files, "seconds": time.perf_counter() - t0, "error": error}
+    return {"files": files, "seconds": time.perf_counter() - t0, "error": error,
+            "prediction": prediction}
