@@ -295,7 +295,9 @@ def layered_cornea(anterior: Surface, posterior: Surface, limbus_diameter: float
                    centre_size: Optional[float] = None,
                    centre_diameter: Optional[float] = None,
                    curves: Optional[Mapping[str, Curve]] = None,
-                   collapse_tolerance: float = COLLAPSE_TOLERANCE) -> LayeredMesh:
+                   collapse_tolerance: float = COLLAPSE_TOLERANCE,
+                   curve_size: Optional[float] = None,
+                   curve_width: Optional[float] = None) -> LayeredMesh:
     """Like :func:`create_cornea_mesh`, returning the :class:`LayeredMesh`."""
     t0 = time.perf_counter()
     _check_positive("limbus_diameter", limbus_diameter)
@@ -309,7 +311,8 @@ def layered_cornea(anterior: Surface, posterior: Surface, limbus_diameter: float
 
     disk = triangulate_disk(radius, element_size, centre_size=centre_size,
                             centre_radius=None if centre_diameter is None
-                            else 0.5 * centre_diameter, curves=curves)
+                            else 0.5 * centre_diameter, curves=curves,
+                            curve_size=curve_size, curve_width=curve_width)
     t1 = time.perf_counter()
 
     disk = _radially_ordered(disk)

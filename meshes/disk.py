@@ -107,7 +107,9 @@ class DiskTriangulation:
 def triangulate_disk(radius: float, element_size: float,
                      centre_size: Optional[float] = None,
                      centre_radius: Optional[float] = None,
-                     curves: Optional[Mapping[str, Curve]] = None) -> DiskTriangulation:
+                     curves: Optional[Mapping[str, Curve]] = None,
+                     curve_size: Optional[float] = None,
+                     curve_width: Optional[float] = None) -> DiskTriangulation:
     """Triangulate a disk centred at the origin with gmsh.
 
     Parameters
@@ -126,6 +128,14 @@ def triangulate_disk(radius: float, element_size: float,
         Name -> :class:`Arc` or :class:`Segment` to embed; curves may cross
         or touch each other (gmsh's OCC ``fragment`` splits them), and must
         lie strictly inside the disk.
+    curve_size : float, optional
+        A finer target edge length within ``curve_width`` of the embedded
+        curves (surgical rims, hinge, incision, lens zone edges); the size
+        grows linearly to the surrounding size over a further
+        ``2 * element_size`` (gmsh ``Distance`` and ``Threshold`` fields,
+        combined with the central refinement by ``Min``).
+    curve_width : float, optional
+        Half-width (mm) of that band; default ``2 * curve_size``.
 
     Returns
     -------
@@ -147,6 +157,15 @@ def triangulate_disk(radius: float, element_size: float,
     curves = dict(curves or {})
     for name, curve in curves.items():
         _check_curve(name, curve, radius)
+    if curve_size is not None:
+        _check_positive("curve_size", curve_size)
+        if curve_size > element_size:
+            raise ValueError(f"curve_size must be in (0, element_size={element_size}], "
+                             f"got {curve_size}")
+        if not curves:
+            raise ValueError("curve_size is given but there are no curves to refine along")
+        curve_width = 2.0 * curve_size if curve_width is None else curve_width
+        _check_positive("curve_width", curve_width)
 
     with gmsh_scratch_model("skcornea-disk"):
         gmsh.option.setNumber("General.NumThreads", 1)
@@ -159,17 +178,34 @@ def triangulate_disk(radius: float, element_size: float,
         occ.synchronize()
         gmsh.option.setNumber("Mesh.Algorithm", _FRONTAL_DELAUNAY)
         gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", 0)
-        if centre_size is None:
+        fields = []
+        if centre_size is not None:
+            width = 2.0 * element_size
+            fields.append(gmsh.model.mesh.field.add("MathEval"))
+            gmsh.model.mesh.field.setString(
+                fields[-1], "F",
+                f"{centre_size} + ({element_size} - {centre_size}) * "
+                f"Min(1, Max(0, (Sqrt(x*x + y*y) - {centre_radius}) / {width}))")
+        if curve_size is not None:
+            tags = [tag for kids in children[2:] for dim, tag in kids if dim == 1]
+            dist = gmsh.model.mesh.field.add("Distance")
+            gmsh.model.mesh.field.setNumbers(dist, "CurvesList", tags)
+            gmsh.model.mesh.field.setNumber(dist, "Sampling", 200)
+            fields.append(gmsh.model.mesh.field.add("Threshold"))
+            gmsh.model.mesh.field.setNumber(fields[-1], "InField", dist)
+            gmsh.model.mesh.field.setNumber(fields[-1], "SizeMin", curve_size)
+            gmsh.model.mesh.field.setNumber(fields[-1], "SizeMax", element_size)
+            gmsh.model.mesh.field.setNumber(fields[-1], "DistMin", curve_width)
+            gmsh.model.mesh.field.setNumber(fields[-1], "DistMax",
+                                            curve_width + 2.0 * element_size)
+        if not fields:
             gmsh.option.setNumber("Mesh.MeshSizeMin", element_size)
             gmsh.option.setNumber("Mesh.MeshSizeMax", element_size)
         else:
-            width = 2.0 * element_size
-            fid = gmsh.model.mesh.field.add("MathEval")
-            gmsh.model.mesh.field.setString(
-                fid, "F",
-                f"{centre_size} + ({element_size} - {centre_size}) * "
-                f"Min(1, Max(0, (Sqrt(x*x + y*y) - {centre_radius}) / {width}))")
-            gmsh.model.mesh.field.setAsBackgroundMesh(fid)
+            if len(fields) > 1:
+                fields.append(gmsh.model.mesh.field.add("Min"))
+                gmsh.model.mesh.field.setNumbers(fields[-1], "FieldsList", fields[:-1])
+            gmsh.model.mesh.field.setAsBackgroundMesh(fields[-1])
             gmsh.option.setNumber("Mesh.MeshSizeFromPoints", 0)
             gmsh.option.setNumber("Mesh.MeshSizeExtendFromBoundary", 0)
         gmsh.model.mesh.generate(2)

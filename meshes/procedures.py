@@ -129,7 +129,9 @@ def prk_mesh(anterior, posterior, limbus_diameter: float, element_size: float, *
              centre_size: Optional[float] = None, centre_diameter: Optional[float] = None,
              divisions: Optional[int] = None, lens_divisions: int = 1,
              ablation_name: str = "ablation", body_name: str = "cornea",
-             collapse_tolerance: float = COLLAPSE_TOLERANCE) -> ProcedureMesh:
+             collapse_tolerance: float = COLLAPSE_TOLERANCE,
+               curve_size: Optional[float] = None,
+               curve_width: Optional[float] = None) -> ProcedureMesh:
     """Mesh of a cornea with a PRK ablation volume under the anterior surface.
 
     Parameters
@@ -157,6 +159,9 @@ def prk_mesh(anterior, posterior, limbus_diameter: float, element_size: float, *
         Subdomain names of the lens and of the rest.
     collapse_tolerance : float, optional
         Lens thickness (mm) below which the lens collapses at a node.
+    curve_size, curve_width : float, optional
+        In-plane refinement along the embedded curves (rims, hinge, incision, zone edges):
+        see :func:`~skcornea.meshes.disk.triangulate_disk`.
 
     Returns
     -------
@@ -174,7 +179,8 @@ def prk_mesh(anterior, posterior, limbus_diameter: float, element_size: float, *
     lm = layered_cornea(anterior, posterior, limbus_diameter, element_size, layers=layers,
                         centre_size=centre_size,
                         centre_diameter=centre_diameter or zone_diameter,
-                        curves=curves, collapse_tolerance=collapse_tolerance)
+                        curves=curves, collapse_tolerance=collapse_tolerance,
+                        curve_size=curve_size, curve_width=curve_width)
     _check_lens_zone(lm, 1, "ablation_depth", zone_diameter)
     t1 = time.perf_counter()
     mesh = with_sets(lm.mesh, boundaries={"ablation_bed": lens_bed(lm, 1)})
@@ -190,7 +196,9 @@ def lasik_mesh(anterior, posterior, limbus_diameter: float, element_size: float,
                flap_divisions: int = 2, lens_divisions: int = 1,
                ablation_name: str = "ablation", body_name: str = "cornea",
                flap_name: str = "flap",
-               collapse_tolerance: float = COLLAPSE_TOLERANCE) -> ProcedureMesh:
+               collapse_tolerance: float = COLLAPSE_TOLERANCE,
+               curve_size: Optional[float] = None,
+               curve_width: Optional[float] = None) -> ProcedureMesh:
     """Mesh of a cornea with a LASIK flap (bed, side cut, hinge) and the ablation under it.
 
     Parameters
@@ -225,6 +233,9 @@ def lasik_mesh(anterior, posterior, limbus_diameter: float, element_size: float,
         Subdomain names.
     collapse_tolerance : float, optional
         Lens thickness (mm) below which the lens collapses at a node.
+    curve_size, curve_width : float, optional
+        In-plane refinement along the embedded curves (rims, hinge, incision, zone edges):
+        see :func:`~skcornea.meshes.disk.triangulate_disk`.
 
     Returns
     -------
@@ -262,7 +273,8 @@ def lasik_mesh(anterior, posterior, limbus_diameter: float, element_size: float,
         centre_diameter = 0.5 * (flap_diameter + limbus_diameter)
     lm = layered_cornea(anterior, posterior, limbus_diameter, element_size, layers=layers,
                         centre_size=centre_size, centre_diameter=centre_diameter,
-                        curves=curves, collapse_tolerance=collapse_tolerance)
+                        curves=curves, collapse_tolerance=collapse_tolerance,
+                        curve_size=curve_size, curve_width=curve_width)
     if lens:
         _check_lens_zone(lm, 1, "ablation_depth", zone_diameter)
     t1 = time.perf_counter()
@@ -307,7 +319,9 @@ def smile_mesh(anterior, posterior, limbus_diameter: float, element_size: float,
                cap_divisions: int = 2, lenticule_divisions: int = 1,
                lenticule_name: str = "lenticule", body_name: str = "cornea",
                cap_name: str = "cap",
-               collapse_tolerance: float = COLLAPSE_TOLERANCE) -> ProcedureMesh:
+               collapse_tolerance: float = COLLAPSE_TOLERANCE,
+               curve_size: Optional[float] = None,
+               curve_width: Optional[float] = None) -> ProcedureMesh:
     """Mesh of a cornea with a SMILE cap interface, lenticule, uncut cap edge and incision.
 
     Parameters
@@ -341,6 +355,9 @@ def smile_mesh(anterior, posterior, limbus_diameter: float, element_size: float,
         Subdomain names.
     collapse_tolerance : float, optional
         Lenticule thickness (mm) below which it collapses at a node.
+    curve_size, curve_width : float, optional
+        In-plane refinement along the embedded curves (rims, hinge, incision, zone edges):
+        see :func:`~skcornea.meshes.disk.triangulate_disk`.
 
     Returns
     -------
@@ -369,7 +386,8 @@ def smile_mesh(anterior, posterior, limbus_diameter: float, element_size: float,
     layers.append(Layer(top=None, divisions=cap_divisions, name=body_name))
     lm = layered_cornea(anterior, posterior, limbus_diameter, element_size, layers=layers,
                         centre_size=centre_size, centre_diameter=centre_diameter or cap_diameter,
-                        curves=curves, collapse_tolerance=collapse_tolerance)
+                        curves=curves, collapse_tolerance=collapse_tolerance,
+                        curve_size=curve_size, curve_width=curve_width)
     _check_lens_zone(lm, 1, "lenticule_thickness", lenticule_diameter)
     t1 = time.perf_counter()
 

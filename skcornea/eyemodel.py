@@ -16,6 +16,7 @@ every modelling choice an explicit field of :class:`ModelOptions`:
 
 from dataclasses import dataclass, field
 from enum import Enum
+from typing import Optional
 
 import numpy as np
 from skfem import Basis, ElementTetP2
@@ -75,6 +76,11 @@ class ModelOptions:
         Finer in-plane size in the central zone [mm] (None: uniform).
     centre_diameter_mm : float
         Diameter of that central zone [mm].
+    curve_element_size_mm : float or None
+        Finer in-plane size along the embedded surgical curves (flap or cap rim, hinge,
+        incision, edge of the ablation or lenticule zone) [mm]; None: no extra refinement.
+    curve_band_mm : float or None
+        Half-width of that refined band [mm] (None: twice ``curve_element_size_mm``).
     divisions : int
         Element layers through the stroma below the flap/cap and lens layers.
     flap_divisions : int
@@ -114,6 +120,8 @@ class ModelOptions:
     element_size_mm: float = 1.0
     centre_element_size_mm: float = 0.5
     centre_diameter_mm: float = 9.5
+    curve_element_size_mm: Optional[float] = None
+    curve_band_mm: Optional[float] = None
     divisions: int = 3
     flap_divisions: int = 2
     lens_divisions: int = 1
@@ -136,6 +144,12 @@ class ModelOptions:
                 0.02 <= self.centre_element_size_mm <= self.element_size_mm):
             raise ValueError(f"centre_element_size_mm = {self.centre_element_size_mm!r}: allowed"
                              f" [0.02, element_size_mm = {self.element_size_mm}] mm")
+        if self.curve_element_size_mm is not None and not (
+                0.02 <= self.curve_element_size_mm <= self.element_size_mm):
+            raise ValueError(f"curve_element_size_mm = {self.curve_element_size_mm!r}: allowed"
+                             f" [0.02, element_size_mm = {self.element_size_mm}] mm or None")
+        if self.curve_band_mm is not None and not (0.0 < self.curve_band_mm <= 3.0):
+            raise ValueError(f"curve_band_mm = {self.curve_band_mm!r}: allowed (0, 3] mm or None")
         if not (1 <= int(self.divisions) <= 40):
             raise ValueError(f"divisions = {self.divisions!r}: allowed 1..40")
         if not (2 <= int(self.flap_divisions) <= 12):

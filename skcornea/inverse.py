@@ -32,8 +32,10 @@ reference coordinates X (:meth:`~skcornea.model.Model.with_reference`).  Two sol
     factorised forward tangent (:math:`(I - S T K^{-1}) z = -G`, :math:`\Delta q = K^{-1} z`);
     S v is a central finite difference in the reference coordinates at fixed q, evaluated
     *exactly* for the moved isoparametric mesh by transporting the quadrature data (see
-    :func:`transport_quadrature`; no basis is rebuilt).  A backtracking line search on
-    :math:`\|G\|` and a load continuation (cut-back of the pressure) globalise it; when no load
+    :func:`transport_quadrature`; no basis is rebuilt).  A line search
+    (``InverseOptions.line_search``: by default along the directional derivative
+    :math:`\Delta q \cdot G`, as :mod:`skcornea.newton`; or backtracking on :math:`\|G\|`)
+    and a load continuation (cut-back of the pressure) globalise it; when no load
     step below ``min_load_step`` converges, :class:`InverseError` says up to which pressure a
     reference was found.
 
@@ -739,8 +741,9 @@ def newton_krylov(measured, options=None):
     1996, in displacement form): inexact Newton, the Jacobian-vector product
     :math:`(K - S T) w` with the forward tangent K and the shape sensitivity S (central finite
     difference on the exactly transported quadrature, :func:`transport_quadrature`), GMRES
-    right-preconditioned with the factorised K, Eisenstat-Walker forcing, a backtracking line
-    search on :math:`\|G\|`, and a continuation in the pressure (halving the load step on
+    right-preconditioned with the factorised K, Eisenstat-Walker forcing, a line search
+    (:func:`_line_search`: ``"energy"``, the default, or ``"residual"`` backtracking on
+    :math:`\|G\|`), and a continuation in the pressure (halving the load step on
     failure, from the last converged load factor, with a proportional predictor).
 
     Parameters

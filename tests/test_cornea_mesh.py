@@ -275,3 +275,37 @@ def test_collapsible_layer_must_not_be_negative():
               Layer(top=None, divisions=1, name="lens", collapse=True)]
     with pytest.raises(ValueError, match="collapse_tolerance"):
         create_cornea_mesh(anterior, posterior, LIMBUS_DIAMETER, 1.0, layers=layers)
+
+
+def test_refinement_along_embedded_curves():
+    """curve_size: edges near the embedded curves get the finer size, the rest keeps its own."""
+    from skcornea.meshes.disk import Arc, Segment, triangulate_disk
+    curves = {"rim": Arc(3.25), "chord": Segment((-1.0, -4.5), (1.0, -4.5))}
+
+    def edge_lengths(d):
+        e = np.hstack([d.triangles[[0, 1]], d.triangles[[1, 2]], d.triangles[[2, 0]]])
+        mid = 0.5 * (d.xy[:, e[0]] + d.xy[:, e[1]])
+        return np.linalg.norm(d.xy[:, e[0]] - d.xy[:, e[1]], axis=0), mid
+
+    base = triangulate_disk(6.0, 1.0, centre_size=0.5, centre_radius=4.75, curves=curves)
+    fine = triangulate_disk(6.0, 1.0, centre_size=0.5, centre_radius=4.75, curves=curves,
+                            curve_size=0.2, curve_width=0.3)
+    out = {}
+    for name, d in (("base", base), ("fine", fine)):
+        h, mid = edge_lengths(d)
+        r = np.hypot(*mid)
+        near_rim = np.abs(r - 3.25) < 0.25
+        near_chord = (np.abs(mid[1] + 4.5) < 0.25) & (np.abs(mid[0]) < 0.8)
+        far = r < 2.0
+        out[name] = [h[near_rim].mean(), h[near_chord].mean(), h[far].mean()]
+        print(f"\n{name}: mean edge near the arc {out[name][0]:.3f}, near the segment"
+              f" {out[name][1]:.3f}, r < 2 mm {out[name][2]:.3f} mm")
+    assert out["fine"][0] < 0.27 and out["fine"][1] < 0.27
+    assert out["base"][0] > 0.4
+    assert out["fine"][2] == pytest.approx(out["base"][2], rel=0.1)
+    n = np.unique(fine.curve_edges["rim"])
+    assert np.abs(np.hypot(*fine.xy[:, n]) - 3.25).max() < 1e-12
+    with pytest.raises(ValueError, match="curve_size"):
+        triangulate_disk(6.0, 1.0, curves=curves, curve_size=2.0)
+    with pytest.raises(ValueError, match="no curves"):
+        triangulate_disk(6.0, 1.0, curve_size=0.2)

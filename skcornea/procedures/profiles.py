@@ -103,4 +103,7 @@ def mesh_options(options):
     if options.centre_element_size_mm is not None:
         kw["centre_size"] = options.centre_element_size_mm
         kw["centre_diameter"] = options.centre_diameter_mm
+    if options.curve_element_size_mm is not None:
+        kw["curve_size"] = options.curve_element_size_mm
+        kw["curve_width"] = options.curve_band_mm
     return kw
