@@ -108,7 +108,7 @@ EYE_COLUMNS = (
     "elements", "nodes", "n_steps", "newton_iterations", "wall_s", "worker_threads",
     "km_pre_sim_D", "cyl_pre_sim_D", "axis_pre_sim_deg", "k1_pre_sim_D", "k2_pre_sim_D",
     "km_post_sim_D", "cyl_post_sim_D", "axis_post_sim_deg", "k1_post_sim_D", "k2_post_sim_D",
-    "km_post_pred_D", "gap_model",
+    "km_post_pred_D", "cyl_post_pred_D", "axis_post_pred_deg", "gap_model",
     "km_pre_meas_D", "cyl_pre_meas_D", "axis_pre_meas_deg",
     "km_post_meas_D", "cyl_post_meas_D", "axis_post_meas_deg",
     "km_pre_paper_D", "cyl_pre_paper_D", "axis_pre_paper_deg",
@@ -121,7 +121,8 @@ values (post-op empty for the withheld eyes), ``*_paper`` the paper's FE values 
 ``err_* = Km(model) - Km(Pentacam)``; ``cyl`` is K2 - K1 >= 0 along the flat ``axis``.
 ``km_post_pred_D`` is ``km_post_sim_D`` corrected by the gap model (:mod:`skcornea.gap.model`,
 its id in ``gap_model``; empty with ``gap_model="none"`` or where the eye lacks a signature the
-model needs)."""
+model needs); ``cyl_post_pred_D``/``axis_post_pred_deg`` the post-op cylinder with the same
+parameters applied to the effect's power-vector signatures."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -591,7 +592,10 @@ def run_cohort(eye_ids=None, out_dir="cohort-run", options=None, executor="proce
     from skcornea.gap.model import load_model
 
     model = load_model(gap_model)  # a bad model file fails here, before any eye runs
-    gap_model = "none" if model is None else model.source
+    if model is None:
+        gap_model = "none"
+    elif gap_model != "default":  # a worker resolves "default" in its own installation
+        gap_model = model.source
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
 
@@ -689,6 +693,16 @@ def _eye_state(out_dir, eye_id):
     return summary, error, task
 
 
+def _corrected_cylinder(cyl_d, flat_axis_deg, dj):
+    """(cylinder, flat axis) of the keratometric power vector of (cyl_d, flat_axis_deg) plus
+    ``dj`` = (dJ0, dJ45) [D] (:func:`skcornea.alpins.keratometric_vector`)."""
+    from skcornea.alpins import PowerVector, keratometric_vector
+
+    v = keratometric_vector(cyl_d, flat_axis_deg % 180.0) + PowerVector(dj[0], dj[1])
+    c, a = v.keratometric()
+    return float(c), float(a)
+
+
 def eye_rows(out_dir, gap_model="default"):
     """One dict per eye of a run folder, keys :data:`EYE_COLUMNS` (missing values None).
 
@@ -748,6 +762,9 @@ def eye_rows(out_dir, gap_model="default"):
                 row["gap_model"] = model.model_id
                 if pred["correction_km_D"] is not None:
                     row["km_post_pred_D"] = row["km_post_sim_D"] + pred["correction_km_D"]
+                if pred.get("correction_j_D") is not None:
+                    row["cyl_post_pred_D"], row["axis_post_pred_deg"] = _corrected_cylinder(
+                        row["cyl_post_sim_D"], row["axis_post_sim_deg"], pred["correction_j_D"])
         elif error is not None:
             row.update({"status": STATUS_FAILED, "error": error.get("error"),
                         "wall_s": error.get("seconds")})

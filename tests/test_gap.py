@@ -210,6 +210,45 @@ def test_each_effect_is_scored_on_the_eyes_that_have_its_signature():
     assert rk["treatment_efficacy"]["all_eyes"]
 
 
+def test_astigmatism_of_the_km_fitted_effect_against_hand_computation():
+    """The parameter fitted on Km, applied to the J signatures: with outcomes made exactly by
+    the effect (Km and J), the held-out vector error vanishes; the simulation's error is
+    2 theta |s_J| by hand."""
+    theta = 0.15
+    d = _toy(seed=13, theta=0.0, noise=0.0)
+    rng = np.random.default_rng(13)
+    sj = rng.normal(0.0, 0.2, (d.n, 2))
+    d.km_post_meas = d.km_post_sim + theta * d.signatures["treatment_efficacy"]
+    d.j_pre_sim = rng.normal(0.0, 0.3, (d.n, 2))
+    d.j_pre_meas = d.j_pre_sim.copy()
+    d.j_post_sim = d.j_pre_sim + rng.normal(0.0, 0.1, (d.n, 2))
+    d.j_post_meas = d.j_post_sim + theta * sj
+    d.signatures_j = {"treatment_efficacy": sj}
+    res = cv.rank_effects(cv.cross_validate(d, "patient", [get_effect("treatment_efficacy")]))
+    a0 = res["models"]["simulation"]["astigmatism"]
+    a1 = res["models"]["treatment_efficacy"]["astigmatism"]
+    hand = np.sqrt(np.mean((2 * theta * np.hypot(sj[:, 0], sj[:, 1]))**2))
+    assert a0["post_vector_rmse_D"] == pytest.approx(hand, rel=1e-12)
+    assert a0["sia_vector_rmse_D"] == pytest.approx(hand, rel=1e-12)
+    assert a1["post_vector_rmse_D"] < 1e-9 and a1["n"] == d.n
+    assert a1["post_vs_simulation"]["closure"] == pytest.approx(1.0, abs=1e-9)
+    # without J signatures there is no astigmatism prediction (and no error)
+    d.signatures_j = {}
+    res = cv.rank_effects(cv.cross_validate(d, "patient", [get_effect("treatment_efficacy")]))
+    assert res["models"]["treatment_efficacy"]["astigmatism"] is None
+
+
+def test_corrected_cylinder_adds_power_vectors():
+    from skcornea.cohort import _corrected_cylinder
+
+    # 1 D with the flat meridian at 0 deg: J0 = -0.5; adding dJ0 = +0.5 cancels it
+    c, _ = _corrected_cylinder(1.0, 0.0, (0.5, 0.0))
+    assert c == pytest.approx(0.0, abs=1e-12)
+    # adding dJ45 = -0.5 to nothing: 1 D, flat meridian at 45 deg
+    c, a = _corrected_cylinder(0.0, 0.0, (0.0, -0.5))
+    assert (c, a) == (pytest.approx(1.0), pytest.approx(45.0))
+
+
 def test_effect_library_validation():
     assert len({e.name for e in LIBRARY}) == len(LIBRARY)
     for e in LIBRARY:
@@ -650,6 +689,14 @@ def test_cohort_run_writes_km_post_pred_and_report_recomputes_it(tmp_path, capsy
     assert r["gap_model"] == gm.load_model(other).model_id
     assert float(r["km_post_pred_D"]) == pytest.approx(sim - 0.1 * (sim - pre), abs=1e-9)
     assert summary["gap"]["km_post_pred_D"] == pytest.approx(float(r["km_post_pred_D"]))
+    # the cylinder: J_pred = J_post - 0.1 (J_post - J_pre), by hand with the power vectors
+    from skcornea.alpins import keratometric_vector
+
+    jv = [keratometric_vector(float(r[f"cyl_{t}_sim_D"]), float(r[f"axis_{t}_sim_deg"]) % 180)
+          for t in ("pre", "post")]
+    j0 = jv[1].j0_d - 0.1 * (jv[1].j0_d - jv[0].j0_d)
+    j45 = jv[1].j45_d - 0.1 * (jv[1].j45_d - jv[0].j45_d)
+    assert float(r["cyl_post_pred_D"]) == pytest.approx(2 * np.hypot(j0, j45), abs=1e-6)
     assert float(r["err_post_pred_D"]) == pytest.approx(
         float(r["km_post_pred_D"]) - float(r["km_post_meas_D"]), abs=1e-12)
 

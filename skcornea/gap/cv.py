@@ -42,7 +42,8 @@ from skcornea.gap.effects import library
 from skcornea.gap.fit import fit_bias, fit_effect, fit_nomogram
 from skcornea.gap.residuals import mean_cluster
 
-__all__ = ["SCHEMES", "ALPHA", "CONFOUND_R", "folds", "coverage", "cross_validate", "paired",
+__all__ = ["SCHEMES", "ALPHA", "CONFOUND_R", "folds", "coverage", "cross_validate",
+           "astigmatism_errors", "paired",
            "calibration_test", "can_mimic",
            "rank_effects", "diagnose_effects"]
 
@@ -120,13 +121,16 @@ def cross_validate(data, scheme="patient", effects=None):
         Km, NaN where not tested or without the effect's signatures), ``thetas`` (effect ->
         list of (theta, key) per fold), ``selected`` (effect chosen per fold),
         ``coverage`` (effect -> bool mask of its eyes), ``candidates`` (the effects
-        ``selected`` chooses from), ``data`` (the measured eyes).
+        ``selected`` chooses from), ``data`` (the measured eyes), ``pred_j`` (simulation,
+        effects, selected -> held-out post-op power vector (J0, J45), shape (n, 2): the
+        Km-fitted parameter applied to the J signatures).
     """
     d = data.subset(data.measured)
     effects = _effects(d, effects)
     n = d.n
     names = list(BASELINES) + [e.name for e in effects] + ["selected"]
     pred = {k: np.full(n, np.nan) for k in names}
+    pred_j = {k: np.full((n, 2), np.nan) for k in names if k not in ("bias", "nomogram")}
     thetas = {e.name: [] for e in effects}
     bounds = {e.name: 0 for e in effects}
     cover = {e.name: coverage(d, e) for e in effects}
@@ -137,6 +141,7 @@ def cross_validate(data, scheme="patient", effects=None):
         train, test = d.subset(tr), d.subset(te)
         tested[te] = True
         pred["simulation"][te] = test.km_post_sim
+        pred_j["simulation"][te] = test.j_post_sim
         pred["bias"][te] = fit_bias(train).predict(test)
         pred["nomogram"][te] = fit_nomogram(train).predict(test)
         best = None
@@ -149,12 +154,15 @@ def cross_validate(data, scheme="patient", effects=None):
             thetas[e.name].append((f.theta, f.key))
             bounds[e.name] += int(f.at_bound)
             pred[e.name][te_e] = f.predict(d.subset(te_e))
+            pred_j[e.name][te_e] = f.predict_j(d.subset(te_e))
             if e.name in candidates and (best is None or f.sse_after < best[0].sse_after):
                 best = (f, e)
         if best is not None:
             pred["selected"][te] = best[0].predict(test)
+            pred_j["selected"][te] = best[0].predict_j(test)
             chosen.append(best[1].name)
-    return {"scheme": scheme, "tested": tested, "pred": pred, "thetas": thetas,
+    return {"scheme": scheme, "tested": tested, "pred": pred, "pred_j": pred_j,
+            "thetas": thetas,
             "selected": chosen, "data": d, "effects": [e.name for e in effects],
             "at_bound": bounds, "coverage": cover, "candidates": candidates}
 
@@ -180,6 +188,35 @@ def _summ(e, clusters):
             "se_mean": m["se"],
             "ci95": list(m["ci95"]), "rmse": float(np.sqrt(np.mean(e**2))),
             "mse": float(np.mean(e**2))}
+
+
+def astigmatism_errors(data, tested, pred_j, sim_j):
+    r"""Held-out errors of a predicted post-op power vector against the measured one.
+
+    Magnitudes of the vector differences in cylinder units, :math:`2|J_{pred} - J_{meas}|`
+    for the post-op keratometric astigmatism and :math:`2|SIA_{pred} - SIA_{meas}|` for the
+    surgically induced astigmatism (:math:`SIA = J_{post} - J_{pre}`, the simulated pre-op
+    vector for the prediction), with their RMS and the paired comparison (:func:`paired`)
+    against the simulation on the same eyes.  None with fewer than 2 eyes with all vectors.
+    """
+    ok = (tested & np.isfinite(pred_j).all(1) & np.isfinite(sim_j).all(1)
+          & np.isfinite(data.j_post_meas).all(1) & np.isfinite(data.j_pre_meas).all(1)
+          & np.isfinite(data.j_pre_sim).all(1))
+    if ok.sum() < 2:
+        return None
+    cl = data.patient[ok]
+    sia_meas = data.j_post_meas[ok] - data.j_pre_meas[ok]
+
+    def mag(v):
+        return 2.0 * np.hypot(v[:, 0], v[:, 1])
+
+    post0, post1 = (mag(p[ok] - data.j_post_meas[ok]) for p in (sim_j, pred_j))
+    sia0, sia1 = (mag(p[ok] - data.j_pre_sim[ok] - sia_meas) for p in (sim_j, pred_j))
+    return {"n": int(ok.sum()),
+            "post_vector_rmse_D": float(np.sqrt(np.mean(post1**2))),
+            "post_vs_simulation": paired(post0, post1, cl),
+            "sia_vector_rmse_D": float(np.sqrt(np.mean(sia1**2))),
+            "sia_vs_simulation": paired(sia0, sia1, cl)}
 
 
 def paired(e0, e1, clusters):
@@ -255,6 +292,9 @@ def rank_effects(cvr, alpha=ALPHA):
                      "vs_simulation": paired(e0_all[ok], e[ok], cl)}
         if "nomogram" in e_all and k != "nomogram":
             models[k]["vs_nomogram"] = paired(e_all["nomogram"][ok], e[ok], cl)
+    for k, v in (cvr.get("pred_j") or {}).items():
+        if k in models:
+            models[k]["astigmatism"] = astigmatism_errors(d, t, v, cvr["pred_j"]["simulation"])
     m = max(len(cvr["effects"]), 1)
     candidates = cvr.get("candidates", cvr["effects"])
     ranking = []

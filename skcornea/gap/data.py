@@ -70,6 +70,9 @@ class GapData:
         Signature key -> dKm/dtheta per eye [D per unit] (NaN where missing).
     curvatures : dict of ndarray
         Signature key -> second-order coefficient [D per unit^2] (0 where not computed).
+    signatures_j : dict of ndarray, shape (n, 2)
+        Signature key -> d(J0, J45)/dtheta of the post-op keratometric power vector [D per
+        unit] (NaN where missing).
     """
 
     eye: np.ndarray
@@ -87,6 +90,7 @@ class GapData:
     covariates: dict = field(default_factory=dict)
     signatures: dict = field(default_factory=dict)
     curvatures: dict = field(default_factory=dict)
+    signatures_j: dict = field(default_factory=dict)
 
     def __post_init__(self):
         n = len(self.eye)
@@ -109,6 +113,11 @@ class GapData:
                 d[k] = np.asarray(d[k], float)
                 if len(d[k]) != n:
                     raise ValueError(f"GapData: {k!r} has length {len(d[k])} != {n} eyes")
+        for k in list(self.signatures_j):
+            self.signatures_j[k] = np.asarray(self.signatures_j[k], float).reshape(-1, 2)
+            if len(self.signatures_j[k]) != n:
+                raise ValueError(f"GapData.signatures_j: {k!r} has {len(self.signatures_j[k])}"
+                                 f" rows != {n} eyes")
         if len(set(self.eye)) != n:
             raise ValueError("GapData.eye: duplicate eye ids")
 
@@ -143,7 +152,8 @@ class GapData:
                        j_post_meas=self.j_post_meas[idx],
                        covariates={k: v[idx] for k, v in self.covariates.items()},
                        signatures={k: v[idx] for k, v in self.signatures.items()},
-                       curvatures={k: v[idx] for k, v in self.curvatures.items()})
+                       curvatures={k: v[idx] for k, v in self.curvatures.items()},
+                       signatures_j={k: v[idx] for k, v in self.signatures_j.items()})
 
     def with_outcome(self, km_post_meas):
         """A copy with other measured post-op Km (the synthetic benchmark)."""
@@ -278,4 +288,9 @@ def load_run(run_dir, require_signatures=False, cache=True):
                       s["signatures"][k]["km_D"] for s in sigs] for k in keys}
     curvatures = {k: [0.0 if not s or k not in s["signatures"] else
                       s["signatures"][k].get("km_curvature_D", 0.0) for s in sigs] for k in keys}
-    return GapData(**cols, covariates=cov, signatures=signatures, curvatures=curvatures)
+    nan2 = [np.nan, np.nan]
+    signatures_j = {k: [nan2 if not s or k not in s["signatures"] else
+                        [s["signatures"][k].get(c, np.nan) for c in ("j0_D", "j45_D")]
+                        for s in sigs] for k in keys}
+    return GapData(**cols, covariates=cov, signatures=signatures, curvatures=curvatures,
+                   signatures_j=signatures_j)

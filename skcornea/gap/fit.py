@@ -65,6 +65,15 @@ class EffectFit:
         """Corrected post-op Km [D]."""
         return data.km_post_sim + self.correction(data)
 
+    def predict_j(self, data):
+        """Corrected post-op keratometric power vector (J0, J45) [D], shape (n, 2): the
+        parameter fitted on Km applied to the effect's J signatures (first order; NaN where
+        they are missing)."""
+        s = data.signatures_j.get(self.key)
+        if s is None:
+            return np.full((data.n, 2), np.nan)
+        return data.j_post_sim + self.theta * s
+
 
 def _fit_one(r, s, c, lo, hi):
     ok = np.isfinite(s) & np.isfinite(r)

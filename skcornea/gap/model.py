@@ -182,21 +182,25 @@ def predict_from_signatures(model, signatures):
     -------
     dict
         ``model_id``, ``effects`` (names), ``correction_km_D`` [D] (None where a signature is
-        missing), ``error`` (None, or what is missing).
+        missing), ``correction_j_D`` ((J0, J45) [D]: the same parameters times the J
+        signatures, first order; None where missing), ``error`` (None, or what is missing).
     """
     out = {"model_id": model.model_id, "effects": [e.name for e in model.effects],
-           "correction_km_D": None, "error": None}
+           "correction_km_D": None, "correction_j_D": None, "error": None}
     missing = [e.key for e in model.effects if e.key not in signatures]
     if missing:
         out["error"] = (f"no signature {missing} for this eye"
                         + (" (equilibrium effects need --gap-signatures)"
                            if model.needs_equilibrium else ""))
         return out
-    dk = 0.0
+    dk, dj = 0.0, np.zeros(2)
     for e in model.effects:
         s = signatures[e.key]
         dk += e.theta * float(s["km_D"]) + float(s.get("km_curvature_D", 0.0)) * e.theta**2
+        dj += e.theta * np.array([s.get("j0_D", np.nan), s.get("j45_D", np.nan)], float)
     out["correction_km_D"] = float(dk)
+    if np.all(np.isfinite(dj)):
+        out["correction_j_D"] = [float(dj[0]), float(dj[1])]
     return out
 
 
@@ -297,7 +301,10 @@ def fit_model(run_dir, data=None, cache=True):
                         "second_order": bool(np.any(train.curvatures.get(f.key, 0.0))),
                         "n_eyes": int(train.n),
                         "n_patients": int(len(np.unique(train.patient))),
-                        "sse_before": f.sse_before, "sse_after": f.sse_after})
+                        "sse_before": f.sse_before, "sse_after": f.sse_after,
+                        "astigmatism": ("theta applied to the (J0, J45) signatures: "
+                                        "cyl_post_pred_D, axis_post_pred_deg; held out (LOPO,"
+                                        " not fitted to them): see held_out.astigmatism")})
         fitted_eyes = list(map(str, train.eye))
     nomo = fit_nomogram(d)
     ms = lopo["models"]
@@ -308,6 +315,10 @@ def fit_model(run_dir, data=None, cache=True):
         held["shipped_effect_vs_nomogram"] = ms[effects[0]["name"]].get("vs_nomogram")
     if "selected" in ms:
         held["selected_vs_nomogram"] = ms["selected"].get("vs_nomogram")
+    held["astigmatism"] = {k: ms[k].get("astigmatism") for k in ("simulation", "selected")
+                           if k in ms}
+    if effects and effects[0]["name"] in ms:
+        held["astigmatism"]["shipped_effect"] = ms[effects[0]["name"]].get("astigmatism")
     other = {}
     for s_name in ("procedure", "magnitude"):
         r = res["cv"][s_name]

@@ -144,6 +144,20 @@ def _markdown(res, run_dir):
                          f" {vs['mse_reduction']:+.3f} ({vs['se']:.3f}) |"
                          f" {vs['p_one_sided']:.3g} | {vs['closure']:+.2f} |"
                          + (f" {vn['mse_reduction']:+.3f} ({vn['se']:.3f}) |" if vn else " - |"))
+        ast = [(name, m["astigmatism"]) for name, m in r["models"].items()
+               if m.get("astigmatism")]
+        if ast:
+            lines += ["", "Astigmatism, held out: the parameter fitted on Km applied to the"
+                      " effect's (J0, J45) signatures (not fitted to them); error = 2 |J_pred -"
+                      " J_meas| [D] of the post-op keratometric vector and of the SIA:", "",
+                      "| model | eyes | post-op vector RMSE | MSE reduction vs simulation (SE) |"
+                      " SIA vector RMSE | MSE reduction (SE) |", "|---|---|---|---|---|---|"]
+            for name, a_ in ast:
+                po, si = a_["post_vs_simulation"], a_["sia_vs_simulation"]
+                lines.append(f"| {name} | {a_['n']} | {a_['post_vector_rmse_D']:.3f} |"
+                             f" {po['mse_reduction']:+.4f} ({po['se']:.4f}) |"
+                             f" {a_['sia_vector_rmse_D']:.3f} |"
+                             f" {si['mse_reduction']:+.4f} ({si['se']:.4f}) |")
         lines += ["", "Ranking (by held-out MSE reduction; significant: MSE reduction > 0 and"
                   f" calibration p < {r['alpha']}/{r['bonferroni_m']}):", ""]
         for k, e in enumerate(r["ranking"], 1):
