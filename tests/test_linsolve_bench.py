@@ -45,8 +45,9 @@ def test_newton_profile_rows_add_up_to_the_newton_loop():
 
 
 @pytest.mark.skipif(not _pardiso_available(), reason="MKL PARDISO not found")
-def test_cli_bench_solver_same_answer_under_both_settings(capsys):
-    """MKL's defaults (refinement at every solve) and the package's give the same dome15."""
+def test_cli_bench_solver_same_answer_under_all_settings(capsys):
+    """MKL's defaults (refinement at every solve), the package's defaults and the mixed
+    precision give the same dome15 in as many iterations."""
     assert main(["-q", "bench", "solver", "--repeat", "1"]) == 0
     r = json.loads(capsys.readouterr().out)
     med = r["median"]
@@ -55,6 +56,6 @@ def test_cli_bench_solver_same_answer_under_both_settings(capsys):
           + "; solve / factorisation "
           + ", ".join(f"{k} {v['solve_over_factorization']:.3f}" for k, v in med.items())
           + f"; apex uz relative difference {r['max_relative_difference']:.1e}")
-    assert [x["configuration"] for x in r["runs"]] == ["mkl-defaults", "default"]
+    assert [x["configuration"] for x in r["runs"]] == ["mkl-defaults", "default", "mixed"]
     assert r["max_relative_difference"] < 1e-12
-    assert med["default"]["newton_iterations"] == med["mkl-defaults"]["newton_iterations"]
+    assert len({v["newton_iterations"] for v in med.values()}) == 1
