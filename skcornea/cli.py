@@ -11,7 +11,7 @@ or into ``--json FILE``::
     skcornea cohort run [--eyes R01,R02,...] --out DIR [--quick] [--executor process|dask]
                         [--gap-model FILE|default|none]
     skcornea cohort report DIR [--gap-model FILE|default|none]
-    skcornea gap diagnose RUN_DIR [--out DIR] [--benchmark FILE] [--json FILE]
+    skcornea gap diagnose RUN_DIR [--out DIR] [--benchmark FILE] [--no-cache] [--json FILE]
     skcornea gap benchmark [--quick] [--run RUN_DIR] [--out DIR] [--json FILE]
     skcornea gap fit RUN_DIR --out FILE [--no-cache] [--json FILE]
     skcornea alpins cohort [COHORT_DIR] [--convention correction|appendix|both] [--json FILE]
@@ -200,7 +200,8 @@ def _gap_diagnose(args):
     from skcornea.gap.report import diagnose
 
     t0 = time.perf_counter()
-    result = diagnose(args.run_dir, out_dir=args.out, benchmark=args.benchmark)
+    result = diagnose(args.run_dir, out_dir=args.out, benchmark=args.benchmark,
+                      cache=not args.no_cache)
     cv = result["cv"].get("patient", {})
     print(f"gap report: {result['report']}; verdict (leave-one-patient-out):"
           f" {cv.get('verdict')}; {time.perf_counter() - t0:.1f} s", file=sys.stderr)
@@ -270,6 +271,8 @@ def _add_gap_parser(sub):
     d.add_argument("--out", help="report folder (default RUN_DIR/gap)")
     d.add_argument("--benchmark", help="benchmark.json of `skcornea gap benchmark` to include"
                    " (default: OUT/benchmark.json if present)")
+    d.add_argument("--no-cache", action="store_true", help="do not write the surface-only"
+                   " signature caches into the run folder (a read-only run; use --out too)")
     d.add_argument("--json", help="also write the JSON result to this file")
     d.set_defaults(func=_gap_diagnose)
     b = gsub.add_parser("benchmark", help="synthetic twin benchmark: detection, false"
