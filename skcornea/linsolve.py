@@ -98,8 +98,9 @@ class PardisoSettings:
         Maximum number of iterative refinement steps of each solve (iparm[7]).  0 (default):
         PARDISO refines (two steps) only after it perturbed pivots of the factorisation, which
         happens in the unsymmetric mode only.  MKL's default is 2 at every solve: on dome15
-        (SPD mode) that tripled the solve phase and left the relative linear residual where it
-        was (1.8e-12 against 1.7e-12 without).  Newton's convergence is decided on the nonlinear
+        (SPD mode) that made the solve phase 2.7 times longer (0.17 of a factorisation against
+        0.065, ``skcornea bench solver``) and left the relative linear residual where it was
+        (1.8e-12 against 1.7e-12 without).  Newton's convergence is decided on the nonlinear
         residual, and the SPD solves are checked on their linear residual
         (:func:`skcornea.newton.solve`).
     precision : {"double", "mixed"}
@@ -295,8 +296,8 @@ class _PardisoHandle:
     def analyse(self, data):
         """Symbolic analysis (phase 11); the unsymmetric mode's matching and scaling read the
         values ``data`` (float64, converted to the factor's precision)."""
+        self.analysed = True  # also where a failed analysis left memory to release
         self._call(11, data.astype(np.float32) if self.mixed else data)
-        self.analysed = True
 
     def factorize(self, data):
         """Numeric factorisation of the values ``data`` (contiguous float64, pattern order)."""
@@ -339,7 +340,7 @@ class _PardisoHandle:
             rel = float(np.max(np.linalg.norm(r, axis=0) / np.where(bnorm > 0, bnorm, 1.0)))
             if rel <= self.mixed_rtol:
                 return x
-            if rel > 0.5 * previous:
+            if not np.isfinite(rel) or rel > 0.5 * previous:
                 break
             previous = rel
         raise _RefinementStalled(f"mixed-precision refinement stalled at relative residual"
