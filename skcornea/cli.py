@@ -371,7 +371,7 @@ def _bench_airpuff(args):
     from skcornea.tonometry.airpuff import airpuff_refinement
 
     airpuff_refinement(eye_id=args.eye, levels=args.levels, substeps=[
-        int(v) for v in args.substeps.split(",")])
+        int(v) for v in args.substeps.split(",")], estimate=not args.no_estimate)
     return 0
 
 
@@ -522,6 +522,8 @@ def build_parser():
                     " 1.5:1,1.5:2,1.0:2)")
     ap.add_argument("--substeps", default="1,2",
                     help="Newmark steps per frame compared on the coarsest mesh (default 1,2)")
+    ap.add_argument("--no-estimate", action="store_true",
+                    help="do not apply the shipped material estimator to each run")
     ap.set_defaults(func=_bench_airpuff)
 
     s = sub.add_parser("simulate", help="simulate one eye: reference geometry, IOP, surgery, SimK")

@@ -39,6 +39,7 @@ TESTED = {
     "plot_05_keratometry_alpins.py",
     "plot_06_cohort_report.py",
     "plot_07_gap_diagnosis.py",
+    "plot_08_material_estimate.py",
 }
 
 if not TUTORIALS.is_dir():  # pragma: no cover - an install without the docs/ tree
@@ -223,3 +224,18 @@ def test_gap_diagnosis(tmp_path, monkeypatch, capsys):
     assert set(g["res"]["cv"]) == {"patient", "procedure", "magnitude"}
     assert "verdict: treatment_efficacy" in out and "synthetic twin benchmark" in out
     assert shown == [1]
+
+
+def test_material_estimate(tmp_path, monkeypatch, capsys):
+    g, out, shown = run_tutorial("plot_08_material_estimate.py", tmp_path, monkeypatch, capsys)
+    r, truth = g["result"], g["truth"]
+    # the shipped estimator on the shipped synthetic sequence: inside the ranges, with a spread
+    for name, (lo, hi) in (("c10_kpa", (10, 120)), ("k1_kpa", (90, 130)), ("k2", (200, 1000))):
+        assert lo <= r[name] <= hi and r[name + "_std"] > 0
+    assert r["iop_source"] == "given" and r["iop_mmhg"] == truth["iop_mmhg"]
+    assert r["extrapolating"] == []
+    # C10 drives the deformation: recovered within the benchmark's spread (not exactly)
+    assert abs(r["c10_kpa"] - truth["c10_kpa"]) / truth["c10_kpa"] < 0.3
+    assert g["thin"]["extrapolating"] == ["cct_um"]
+    assert g["no_iop"]["iop_source"] == "wIOP, Eq. (1)"
+    assert "extrapolating" in out and shown == [1]

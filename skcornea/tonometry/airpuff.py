@@ -529,7 +529,7 @@ def benchmark_wiop(iops_mmhg=(8.0, 12.0, 16.0, 22.0, 30.0), c10_kpa=(30.0, 78.0,
 
 
 def airpuff_refinement(eye_id="R13", levels="1.5:1,1.5:2,1.0:2", substeps=(1, 2),
-                       positions_mm=None, profile=None, stream=None):
+                       positions_mm=None, profile=None, estimate=True, stream=None):
     """Cost of one air puff per mesh, and the differences of the estimator's observables.
 
     Runs the cohort eye (its own material and IOP) on uniform meshes ``levels`` (coarse to
@@ -537,9 +537,13 @@ def airpuff_refinement(eye_id="R13", levels="1.5:1,1.5:2,1.0:2", substeps=(1, 2)
     frame.  Compares with the finest mesh (and with the most substeps): the relative L2
     difference of the anterior deformation sequence at the estimator's positions (this bounds
     the change of its POD coefficients, the modes being orthonormal), and the changes of the
-    deformation amplitude, the time of maximum velocity and the applanation times.  Prints one
-    JSON object and returns it.
+    deformation amplitude, the time of maximum velocity and the applanation times.  With
+    ``estimate``, the shipped material estimator (trained on the coarsest level) is applied to
+    every run's sequence, with the eye's IOP: the change of its estimates between meshes is the
+    parameter error the training mesh causes.  Prints one JSON object and returns it.
     """
+    import warnings
+
     from skcornea.cohort_data import load_eye
     from skcornea.eyemodel import ModelOptions
     from skcornea.tonometry.estimator import DEFAULT_POSITIONS_MM
@@ -581,11 +585,28 @@ def airpuff_refinement(eye_id="R13", levels="1.5:1,1.5:2,1.0:2", substeps=(1, 2)
     finest = results[len(parsed) - 1]
     out = {"eye": eye_id, "runs": [], "mesh_differences_to_finest": [],
            "time_step_differences": []}
+    estimator = None
+    if estimate:
+        from skcornea.tonometry.estimator import (estimate_from_deformation, geometry_of,
+                                                  load_estimator)
+
+        estimator = load_estimator()
+        out["truth"] = {"c10_kpa": eye.material.c10_kpa, "k1_kpa": eye.material.k1_kpa,
+                        "k2": eye.material.k2, "iop_mmhg": eye.iop.value_mmhg}
     for r in results:
-        out["runs"].append({k: r[k] for k in ("element_size_mm", "divisions", "substeps",
-                                              "nodes", "seconds")}
-                           | {k: (None if v is None else round(v, 4))
-                              for k, v in r["obs"].to_dict().items()})
+        row = ({k: r[k] for k in ("element_size_mm", "divisions", "substeps", "nodes",
+                                  "seconds")}
+               | {k: (None if v is None else round(v, 4))
+                  for k, v in r["obs"].to_dict().items()})
+        if estimator is not None:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                e = estimate_from_deformation(r["seq"], 1e3 * AirPuffOptions().times_s,
+                                              *geometry_of(eye.topography),
+                                              iop_mmhg=eye.iop.value_mmhg, estimator=estimator)
+            row["estimate"] = {k: round(e[k], 2) for k in ("c10_kpa", "k1_kpa", "k2")}
+            row["estimate_extrapolating"] = e["extrapolating"]
+        out["runs"].append(row)
     for r in results[:len(parsed) - 1]:
         out["mesh_differences_to_finest"].append(
             {"mesh": f"{r['element_size_mm']}:{r['divisions']}"} | diff(r, finest))

@@ -41,14 +41,26 @@ import numpy as np
 
 from skcornea.tonometry.airpuff import CORVIS_FRAME_RATE_HZ, CORVIS_FRAMES
 
-__all__ = ["CorvisSequence", "read_sequence", "write_sequence_json", "EXAMPLE_SEQUENCE_FILE",
-           "FRAME_RATE_TOLERANCE"]
+__all__ = ["CorvisSequence", "read_sequence", "write_sequence_json", "sequence_from_result",
+           "EXAMPLE_SEQUENCE_FILE", "FRAME_RATE_TOLERANCE"]
 
 FRAME_RATE_TOLERANCE = 0.005
 """Accepted relative deviation of the frame rate from 4330 frames/s."""
 
 EXAMPLE_SEQUENCE_FILE = Path(__file__).parent / "data" / "corvis_example.json"
-"""A synthetic sequence (simulated with this package's model, the parameters in its note)."""
+"""A synthetic sequence: R13's Km and CCT (43.8 D, 565 um), Rp/Ra 0.81, C10 = 60 kPa, k1 = 110 kPa,
+k2 = 500, IOP 15 mmHg, simulated on the simulation set's mesh; the parameters are in its
+``truth`` block (ignored by the reader).  Made by::
+
+    from skcornea.tonometry.simset import SimulationSetOptions, sample_eye
+    from skcornea.tonometry.airpuff import simulate_airpuff
+    eye = sample_eye([60.0, 110.0, 500.0, 15.0, 43.8, 565.0, 0.81])  # R13: Km 43.8 D, CCT 565 um
+    o = SimulationSetOptions()
+    r = simulate_airpuff(eye, o.model_options(), None, o.airpuff_options())
+    seq = sequence_from_result(r, iop_mmhg=15.0, topography={"km_d": 43.8, "cct_um": 565.0,
+                               "posterior_radius_mm": 0.81 * 337.5 / 43.8}, note="...")
+    write_sequence_json(EXAMPLE_SEQUENCE_FILE, seq, extra={"truth": {...}})
+"""
 
 
 @dataclass(frozen=True)
@@ -178,8 +190,9 @@ def read_sequence(path):
     raise ValueError(f"{path}: unknown extension {path.suffix!r} (allowed: .json, .csv)")
 
 
-def write_sequence_json(path, sequence):
-    """Write a :class:`CorvisSequence` in the JSON format (6 decimals, um/1000 resolution)."""
+def write_sequence_json(path, sequence, extra=None):
+    """Write a :class:`CorvisSequence` in the JSON format (6 decimals, um/1000 resolution);
+    ``extra``: more top-level fields (ignored by the reader)."""
     data = {"format": "skcornea-corvis-sequence", "version": 1,
             "frame_rate_hz": round(float(sequence.frame_rate_hz), 6),
             "positions_mm": [round(float(v), 6) for v in sequence.positions_mm],
@@ -191,5 +204,18 @@ def write_sequence_json(path, sequence):
         data["topography"] = sequence.topography
     if sequence.note:
         data["note"] = sequence.note
+    data.update(extra or {})
     Path(path).write_text(json.dumps(data) + "\n", encoding="utf-8")
     return path
+
+
+def sequence_from_result(result, positions_mm=None, iop_mmhg=None, topography=None, note=""):
+    """The device-format :class:`CorvisSequence` of a simulated
+    :class:`~skcornea.tonometry.airpuff.AirPuffResult` (anterior deformation at fixed
+    positions, default the estimator's)."""
+    from skcornea.tonometry.estimator import DEFAULT_POSITIONS_MM
+    from skcornea.tonometry.rom import profile_deformation
+
+    xs = DEFAULT_POSITIONS_MM if positions_mm is None else np.asarray(positions_mm, dtype=float)
+    d = profile_deformation(result.anterior_x_mm, result.anterior_z_mm, xs)
+    return CorvisSequence(result.times_ms, xs, d, iop_mmhg, dict(topography or {}), note)

@@ -71,6 +71,11 @@ def benchmark_material(estimator=None, train_set=None, test_set=None, retrain=Fa
                        stream=None, repeats=200):
     """Held-out ROM error and parameter MAPE on independent simulations; prints JSON.
 
+    Besides the MAPE of the estimates, it prints that of a guess without information (the
+    centre of each output range: 34.6 kPa, 110 kPa, 600 for the default ranges), so that a
+    target met by the narrowness of a range is not taken for skill, and that of the network fed
+    with the ROM's own sequences of the test parameters (its error where the ROM is exact).
+
     Parameters
     ----------
     estimator : str, Path or MaterialEstimator, optional
@@ -111,11 +116,17 @@ def benchmark_material(estimator=None, train_set=None, test_set=None, retrain=Fa
         stds.append([r[n + "_std"] for n in MATERIAL_NAMES])
     estimates, stds = np.array(estimates), np.array(stds)
     err = mape(estimates, truth)
-    # the ROM's own sequences of the test parameters through the network: the error the network
-    # alone makes where the ROM is exact
-    c_rom = rom.coefficients(test.parameters)
+    # the ROM's own z of the test parameters through the network: the error the network alone
+    # makes where the ROM is exact
+    c_rom = rom.representation(test.parameters)
     m_rom, _, _ = est.predict(c_rom, test.parameters[:, 3:])
     err_rom_inputs = mape(m_rom, truth)
+    # a baseline without information: the centre of the output ranges (in the network's own
+    # output scaling: geometric for C10), whatever the sequence
+    from skcornea.tonometry.estimator import material_from_unit
+
+    centre = material_from_unit(np.full((1, 3), 0.5), est.ranges)
+    err_prior = mape(np.repeat(centre, len(truth), axis=0), truth)
     d0, p0 = test.deformation_mm[0], test.parameters[0]
     t0 = time.perf_counter()
     for _ in range(int(repeats)):
@@ -135,6 +146,8 @@ def benchmark_material(estimator=None, train_set=None, test_set=None, retrain=Fa
            "mape_percent": {n: round(float(v), 2) for n, v in zip(MATERIAL_NAMES, err)},
            "targets_percent": targets,
            "met": {n: bool(v <= targets[n]) for n, v in zip(MATERIAL_NAMES, err)},
+           "mape_percent_range_centre_baseline": {n: round(float(v), 2)
+                                                  for n, v in zip(MATERIAL_NAMES, err_prior)},
            "mape_percent_on_rom_sequences": {n: round(float(v), 2)
                                              for n, v in zip(MATERIAL_NAMES, err_rom_inputs)},
            "within_2_std_fraction": {n: round(float(v), 3)

@@ -19,21 +19,29 @@ The device sees the anterior edge at fixed image columns, so a sequence is first
 fixed spatial positions x_j along the meridian (:func:`profile_deformation`), and the
 snapshots are those resampled deformations.
 
-Regression (:class:`SequenceROM`)
----------------------------------
-From the sampled variables p (C10, k1, k2, IOP, Km, CCT, Rp/Ra; :mod:`~skcornea.tonometry.simset`)
-to the POD coefficients, a polynomial ridge regression on the logarithms of the inputs mapped
-to [0, 1] over their sampling ranges, :math:`\xi_i = \ln(p_i / lo_i) / \ln(hi_i / lo_i)`
-[choice: the deformation depends on stiffness, pressure and thickness roughly as power
-laws, so a low-degree polynomial in the logarithms fits better than in the values]:
+Amplitude and shape, regression (:class:`SequenceROM`)
+-----------------------------------------------------
+The deformation's size varies by a factor ~3 over the sampled stiffnesses, pressures and
+thicknesses, its shape much less.  A sequence is therefore represented by
+:math:`z = (\ln\|s\|, c)`, with c the POD coefficients of the *normalised* sequence
+:math:`s/\|s\|` (:meth:`SequenceROM.encode`; the POD basis is that of the normalised
+snapshots), and :math:`s = e^{z_0} (\bar s + \sum_m c_m v_m)` (:meth:`SequenceROM.decode`).
+From the sampled variables p (C10, k1, k2, IOP, Km, CCT, Rp/Ra;
+:mod:`~skcornea.tonometry.simset`) to z, a polynomial ridge regression on the logarithms of
+the inputs mapped to [0, 1] over their sampling ranges,
+:math:`\xi_i = \ln(p_i / lo_i) / \ln(hi_i / lo_i)`:
 
 .. math::
 
-    \hat c(p) = W^T \phi(\xi(p)), \qquad
-    W = \arg\min \|\Phi W - C\|^2 + \lambda \|W\|^2 \ (\text{no penalty on the constant}),
+    \hat z(p) = W^T \phi(\xi(p)), \qquad
+    W = \arg\min \|\Phi W - Z\|^2 + \lambda m \|W\|^2 \ (\text{no penalty on the constant}),
 
-:math:`\phi` all monomials of total degree <= ``degree``.  Its error on simulations it did not
-see is measured by :meth:`SequenceROM.relative_error` (the benchmark prints it);
+:math:`\phi` all monomials of total degree <= ``degree``, m the number of samples.
+[Choices: the deformation depends on stiffness, pressure and thickness roughly as power laws,
+so low-degree polynomials of the logarithms fit, and the amplitude/shape split halved the
+cross-validated error on the first 46 simulations of the training set (degree 2:
+median 3.7 % against 6.2 %).]  The error on simulations the ROM did not see is
+:meth:`SequenceROM.relative_error` (``skcornea bench material`` prints it);
 :func:`cross_validate_rom` gives the k-fold error used to choose the degree and the penalty.
 """
 
@@ -42,7 +50,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 __all__ = ["PODBasis", "sequence_vector", "profile_deformation", "pod_basis",
-           "polynomial_features", "SequenceROM", "fit_rom", "cross_validate_rom"]
+           "polynomial_features", "SequenceROM", "encode", "decode", "fit_rom",
+           "cross_validate_rom"]
 
 
 @dataclass(frozen=True)
@@ -168,19 +177,21 @@ def polynomial_features(xi, degree):
 
 @dataclass(frozen=True)
 class SequenceROM:
-    """POD basis plus a polynomial ridge regression from the sampled variables to its
-    coefficients (module docstring).
+    """Amplitude/shape representation of sequences and the regression from the sampled
+    variables to it (module docstring).
 
     Attributes
     ----------
     basis : PODBasis
+        POD basis of the normalised sequences s / ||s||.
     positions_mm : ndarray (n_x,)
         Meridian positions of the sequences.
     n_frames : int
     ranges : skcornea.tonometry.simset.SamplingRanges
     degree : int
     ridge : float
-    weights : ndarray (n_features, rank)
+    weights : ndarray (n_features, 1 + rank)
+        Regression of z = (ln ||s||, c).
     """
 
     basis: PODBasis
@@ -199,26 +210,55 @@ class SequenceROM:
         lo, hi = self.ranges.bounds
         return np.log(p / lo) / np.log(hi / lo)
 
-    def coefficients(self, parameters):
-        """Predicted POD coefficients (m, rank)."""
+    def encode(self, snapshots):
+        """z = (ln ||s||, POD coefficients of s / ||s||), shape (m, 1 + rank)."""
+        return encode(self.basis, snapshots)
+
+    def decode(self, z):
+        """Sequence vectors from z (m, 1 + rank)."""
+        return decode(self.basis, z)
+
+    def representation(self, parameters):
+        """Predicted z (m, 1 + rank)."""
         return polynomial_features(self.inputs(parameters), self.degree) @ self.weights
 
     def sequences(self, parameters):
         """Predicted sequence vectors (m, n_frames n_x)."""
-        return self.basis.reconstruct(self.coefficients(parameters))
+        return self.decode(self.representation(parameters))
 
     def relative_error(self, parameters, snapshots):
-        """Per-sequence ||s_ROM - s|| / ||s|| and the POD projection's own error."""
+        """Per-sequence ||s_ROM - s|| / ||s||, and the same of the POD projection
+        decode(encode(s)) (the part of the error the basis alone makes)."""
         S = np.atleast_2d(np.asarray(snapshots, dtype=float))
         norm = np.linalg.norm(S, axis=1)
         rom = np.linalg.norm(self.sequences(parameters) - S, axis=1) / norm
-        proj = np.linalg.norm(self.basis.reconstruct(self.basis.coefficients(S)) - S,
-                              axis=1) / norm
+        proj = np.linalg.norm(self.decode(self.encode(S)) - S, axis=1) / norm
         return rom, proj
 
 
-def fit_rom(parameters, snapshots, positions_mm, n_frames, ranges=None, energy=0.9999,
-            max_rank=12, degree=3, ridge=1e-4, basis=None):
+def encode(basis, snapshots):
+    """(ln ||s||, basis coefficients of s / ||s||) of sequence vectors (m, n) or (n,)."""
+    S = np.asarray(snapshots, dtype=float)
+    one = S.ndim == 1
+    S = np.atleast_2d(S)
+    norm = np.linalg.norm(S, axis=1)
+    if np.any(norm <= 0):
+        raise ValueError("a sequence is identically zero (no deformation)")
+    z = np.column_stack([np.log(norm), basis.coefficients(S / norm[:, None])])
+    return z[0] if one else z
+
+
+def decode(basis, z):
+    """Inverse of :func:`encode` (up to the basis' truncation)."""
+    z = np.asarray(z, dtype=float)
+    one = z.ndim == 1
+    z = np.atleast_2d(z)
+    s = np.exp(z[:, :1]) * basis.reconstruct(z[:, 1:])
+    return s[0] if one else s
+
+
+def fit_rom(parameters, snapshots, positions_mm, n_frames, ranges=None, energy=0.99999,
+            max_rank=12, degree=2, ridge=1e-4, basis=None):
     """Fit a :class:`SequenceROM` to simulated sequences.
 
     Parameters
@@ -231,15 +271,15 @@ def fit_rom(parameters, snapshots, positions_mm, n_frames, ranges=None, energy=0
     n_frames : int
     ranges : SamplingRanges, optional
     energy, max_rank
-        Of :func:`pod_basis`.
+        Of :func:`pod_basis` of the normalised snapshots.
     degree : int
         Total degree of the polynomial regression (1..4).
     ridge : float
-        Ridge penalty lambda (>= 0) on the non-constant terms, relative to the number of
-        samples (the penalty is ``ridge * m``).
+        Ridge penalty lambda (>= 0) on the non-constant terms, per sample (the penalty is
+        ``ridge * m``).
     basis : PODBasis, optional
-        Use this basis (e.g. a larger set's, for cross-validation on fixed modes) instead of
-        the POD of ``snapshots``.
+        Use this basis of normalised sequences (e.g. a larger set's, for cross-validation on
+        fixed modes) instead of the POD of ``snapshots``.
 
     Returns
     -------
@@ -255,15 +295,17 @@ def fit_rom(parameters, snapshots, positions_mm, n_frames, ranges=None, energy=0
         raise ValueError(f"degree = {degree!r}: allowed 1..4")
     if not (np.isfinite(ridge) and ridge >= 0):
         raise ValueError(f"ridge = {ridge!r}: must be finite and >= 0")
-    basis = basis or pod_basis(S, energy=energy, max_rank=max_rank)
+    if basis is None:
+        basis = pod_basis(S / np.linalg.norm(S, axis=1)[:, None], energy=energy,
+                          max_rank=max_rank)
     rom = SequenceROM(basis=basis, positions_mm=np.asarray(positions_mm, dtype=float),
                       n_frames=int(n_frames), ranges=ranges or SamplingRanges(),
                       degree=int(degree), ridge=float(ridge), weights=np.zeros(0))
     Phi = polynomial_features(rom.inputs(P), degree)
-    C = basis.coefficients(S)
+    Z = rom.encode(S)
     pen = np.full(Phi.shape[1], ridge * P.shape[0])
     pen[0] = 0.0
-    W = np.linalg.solve(Phi.T @ Phi + np.diag(pen), Phi.T @ C)
+    W = np.linalg.solve(Phi.T @ Phi + np.diag(pen), Phi.T @ Z)
     return replace(rom, weights=W)
 
 
@@ -276,8 +318,8 @@ def cross_validate_rom(parameters, snapshots, basis, degree, ridge, folds=5, see
 
     Returns
     -------
-    coefficient_errors : ndarray (m, rank)
-        Predicted minus projected coefficients of each sample, predicted without its fold.
+    representation_errors : ndarray (m, 1 + rank)
+        Predicted minus encoded z of each sample, predicted without its fold.
     sequence_errors : ndarray (m,)
         ||s_ROM - s|| / ||s|| per sample, likewise.
     """
@@ -286,14 +328,14 @@ def cross_validate_rom(parameters, snapshots, basis, degree, ridge, folds=5, see
     if not (2 <= int(folds) <= len(P)):
         raise ValueError(f"folds = {folds!r}: allowed 2..{len(P)} (the number of samples)")
     parts = np.array_split(np.random.default_rng(seed).permutation(len(P)), int(folds))
-    C = basis.coefficients(S)
-    res = np.zeros_like(C)
+    Z = encode(basis, S)
+    res = np.zeros_like(Z)
     err = np.zeros(len(P))
     positions = np.zeros(1)
     for f in parts:
         keep = np.setdiff1d(np.arange(len(P)), f)
         rom = fit_rom(P[keep], S[keep], positions, 1, ranges, degree=degree, ridge=ridge,
                       basis=basis)
-        res[f] = rom.coefficients(P[f]) - C[f]
+        res[f] = rom.representation(P[f]) - Z[f]
         err[f] = rom.relative_error(P[f], S[f])[0]
     return res, err

@@ -1,0 +1,375 @@
+"""skcornea.tonometry: the simulation set, the ROM, the network, the Corvis reader and the
+material estimator (issue 8, items 4-6).
+
+No air puff is simulated here (the set generator runs on a stand-in simulator); the shipped
+estimator and sets are exercised as they are.  The benchmark figures come from
+``skcornea bench material``.
+"""
+
+from dataclasses import replace
+import json
+import math
+
+import numpy as np
+import pytest
+
+from skcornea.tonometry import simset
+from skcornea.tonometry.corvis import (EXAMPLE_SEQUENCE_FILE, CorvisSequence, read_sequence,
+                                       write_sequence_json)
+from skcornea.tonometry.estimator import (ESTIMATOR_FILE, DEFAULT_POSITIONS_MM, EstimatorOptions,
+                                          build_estimator, estimate_from_deformation,
+                                          load_estimator, material_from_unit, material_to_unit)
+from skcornea.tonometry.network import MLPEnsemble, train_ensemble
+from skcornea.tonometry.rom import fit_rom, polynomial_features, profile_deformation
+from skcornea.tonometry.simset import (PARAMETER_NAMES, SamplingRanges, latin_hypercube,
+                                       sample_eye)
+from skcornea.tonometry.wiop import ExtrapolationWarning
+
+T_MS = np.arange(140) / 4.33
+
+
+# ------------------------------------------------------------------------------------------
+# design of the set
+
+
+def test_latin_hypercube_strata_seed_and_ranges():
+    r = SamplingRanges()
+    a = latin_hypercube(20, r, seed=3)
+    assert a.shape == (20, len(PARAMETER_NAMES))
+    assert np.array_equal(a, latin_hypercube(20, r, seed=3))
+    assert not np.array_equal(a, latin_hypercube(20, r, seed=4))
+    u = r.to_unit(a)
+    for j in range(u.shape[1]):  # one sample per stratum [k/n, (k+1)/n) of every variable
+        assert sorted(np.floor(u[:, j] * 20).astype(int)) == list(range(20))
+    assert np.allclose(r.from_unit(u), a)
+    lo, hi = r.bounds
+    assert lo[0] == 10.0 and hi[0] == 120.0 and lo[3] == 8.0 and hi[3] == 30.0
+    assert r.outside([5.0, 100, 500, 16, 43, 550, 0.81]) == [("c10_kpa", 5.0, (10.0, 120.0))]
+    with pytest.raises(ValueError, match=r"SamplingRanges.k2 = \(5, 1\)"):
+        SamplingRanges(k2=(5, 1))
+    with pytest.raises(ValueError, match="n = 0"):
+        latin_hypercube(0)
+
+
+def test_sample_eye_geometry():
+    eye = sample_eye([50.0, 100.0, 400.0, 20.0, 45.0, 530.0, 0.8])
+    t = eye.topography
+    assert t.keratometry.km_d == 45.0 and t.keratometry.cylinder_d == 0.0
+    assert t.posterior_radius_mm == pytest.approx(0.8 * 337.5 / 45.0)
+    assert eye.iop.value_mmhg == 20.0 and eye.material.k2 == 400.0
+
+
+class _FakeResult:
+    """What simulate_set reads from an AirPuffResult, from a closed-form 'cornea'."""
+
+    def __init__(self, eye):
+        from skcornea.tonometry.observables import extract_observables
+
+        x = np.linspace(-4, 4, 41)
+        amp = 0.3 + 20.0 / eye.material.c10_kpa
+        d = amp * np.sin(np.pi * np.minimum(T_MS, 30) / 30) ** 2
+        self.times_ms = T_MS
+        self.anterior_x_mm = np.tile(x, (140, 1))
+        self.anterior_z_mm = -x**2 / 15.6 - d[:, None] * np.exp(-x**2 / 4)
+        self.posterior_x_mm, self.posterior_z_mm = self.anterior_x_mm, self.anterior_z_mm - 0.5
+        self.apex_deformation_mm = d
+        self.apex_velocity_m_per_s = np.gradient(d, T_MS)
+        self.iop_mmhg = np.full(140, eye.iop.value_mmhg)
+        self.observables = extract_observables(T_MS, d)
+        self.info = {"n_nodes": 1}
+
+
+def test_simulate_set_chunks_resumes_and_records_failures(tmp_path, monkeypatch):
+    import skcornea.tonometry.airpuff as airpuff
+
+    calls = []
+
+    def fake(eye, model_options=None, profile=None, options=None):
+        calls.append(eye.eye_id)
+        if eye.eye_id == "sample_00003":
+            raise RuntimeError("Newton did not converge")
+        return _FakeResult(eye)
+
+    monkeypatch.setattr(airpuff, "simulate_airpuff", fake)
+    out = tmp_path / "set"
+    r1 = simset.simulate_set(out, 6, chunk=2, seed=7, progress=False)
+    assert (r1["done"], r1["remaining"], r1["simulated"]) == (2, 4, 2)
+    (out / "sample_00002.tmp.npz").write_bytes(b"killed mid-write")  # not a finished sample
+    r2 = simset.simulate_set(out, 6, seed=7, progress=False)
+    assert (r2["done"], r2["failed"], r2["remaining"]) == (5, 1, 0)
+    assert calls == [f"sample_{i:05d}" for i in range(6)]  # each sample simulated once
+    assert "Newton" in json.loads((out / "sample_00003.failed.json").read_text())["error"]
+    assert simset.simulate_set(out, 6, seed=7, progress=False)["simulated"] == 0
+    with pytest.raises(ValueError, match="different design"):
+        simset.simulate_set(out, 6, seed=8, progress=False)
+    params, samples = simset.load_set(out)
+    design = json.loads((out / "design.json").read_text())
+    assert np.allclose(params[0], design["samples"][0])
+    assert samples[0]["anterior_z_mm"].shape == (140, 41)
+    path = simset.export_compact_set(out, tmp_path / "c.npz", DEFAULT_POSITIONS_MM)
+    c = simset.load_compact_set(path)
+    assert c.deformation_mm.shape == (5, 140, 21) and c.meta["failed"] == [3]
+    j = 10  # x = 0
+    assert np.allclose(c.deformation_mm[:, :, j], [s["apex_deformation_mm"] for s in samples],
+                       atol=1e-6)
+
+
+def test_simulate_set_cli(tmp_path, monkeypatch, capsys):
+    import skcornea.tonometry.airpuff as airpuff
+    from skcornea.cli import main
+
+    monkeypatch.setattr(airpuff, "simulate_airpuff", lambda eye, *a, **k: _FakeResult(eye))
+    assert main(["-q", "tonometry", "simulate-set", "--out", str(tmp_path / "s"), "--n", "3",
+                 "--chunk", "2"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["done"] == 2 and out["remaining"] == 1
+
+
+# ------------------------------------------------------------------------------------------
+# ROM
+
+
+def test_profile_deformation_at_fixed_positions():
+    """A profile translated sideways by s and sunk by d: at fixed x the deformation is
+    -(z(x - s) - z(x)) + d, not the material points' d."""
+    x = np.linspace(-4.5, 4.5, 91)
+    z0 = -x**2 / 15.6
+    s, d = 0.2, 0.05
+    X = np.vstack([x, x + s])
+    Z = np.vstack([z0, z0 - d])
+    xs = np.array([-3.0, 0.0, 2.0])
+    out = profile_deformation(X, Z, xs)
+    exact = d + ((xs - s) ** 2 - xs**2) / 15.6
+    assert np.allclose(out[0], 0.0)
+    assert np.allclose(out[1], exact, atol=2e-4)  # linear interpolation on a 0.1 mm grid
+    with pytest.raises(ValueError, match="common x range"):
+        profile_deformation(X, Z, [4.6])  # beyond frame 0 (common range [-4.3, 4.5])
+
+
+def test_rom_amplitude_and_shape():
+    """Sequences s = exp(g(xi)) (cos th(xi) u1 + sin th(xi) u2), xi the unit-scaled logarithms
+    of the inputs, g cubic: with a fixed shape (th = 0) the ROM reproduces unseen sequences to
+    round-off; with a shape turning with the inputs, degree 3 beats degree 1 by far."""
+    r = SamplingRanges()
+    lo, hi = r.bounds
+    rng = np.random.default_rng(0)
+    n_x = 9
+    u1, u2 = np.linalg.qr(rng.normal(size=(140 * n_x, 2)))[0].T
+    xs = np.linspace(-4, 4, n_x)
+
+    def world(P, turn):
+        xi = np.log(P / lo) / np.log(hi / lo)
+        g = -1 + xi[:, 0] ** 3 - xi[:, 3] + xi[:, 1] * xi[:, 4] + 0.5 * xi[:, 2] ** 2 * xi[:, 5]
+        th = turn * (xi[:, 0] - xi[:, 6])
+        return np.exp(g)[:, None] * (np.cos(th)[:, None] * u1 + np.sin(th)[:, None] * u2)
+
+    P, Pt = latin_hypercube(150, r, seed=1), latin_hypercube(10, r, seed=2)
+    assert polynomial_features(np.zeros((1, 7)), 3).shape[1] == math.comb(10, 3)
+    rom = fit_rom(P, world(P, 0.0), xs, 140, r, degree=3, ridge=0.0)
+    err, proj = rom.relative_error(Pt, world(Pt, 0.0))
+    assert err.max() < 1e-8 and proj.max() < 1e-12
+    z = rom.encode(world(Pt, 0.0))
+    assert np.allclose(rom.decode(z), world(Pt, 0.0), rtol=1e-12, atol=0)
+    e3 = fit_rom(P, world(P, 0.3), xs, 140, r, degree=3, ridge=0.0).relative_error(
+        Pt, world(Pt, 0.3))[0]
+    e1 = fit_rom(P, world(P, 0.3), xs, 140, r, degree=1, ridge=0.0).relative_error(
+        Pt, world(Pt, 0.3))[0]
+    print(f"turning shape: held-out error degree 3 {e3.max():.2e}, degree 1 {e1.max():.2e}")
+    assert e3.max() < 0.1 * e1.max()
+    with pytest.raises(ValueError, match="degree = 7"):
+        fit_rom(P, world(P, 0.0), xs, 140, r, degree=7)
+    with pytest.raises(ValueError, match="identically zero"):
+        rom.encode(np.zeros(140 * n_x))
+
+
+# ------------------------------------------------------------------------------------------
+# network
+
+
+def _toy(n, seed):
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(-1, 1, size=(n, 3))
+    y = np.column_stack([0.5 + 0.4 * np.sin(x[:, 0]) * x[:, 1], 0.5 + 0.3 * x[:, 2] ** 2])
+    return x, y
+
+
+def test_network_numpy_forward_matches_torch_and_training_is_reproducible():
+    import torch
+
+    x, y = _toy(512, 0)
+    kw = dict(n_members=2, hidden=(16,), epochs=100, batch_size=128, learning_rate=1e-2, seed=5)
+    net, hist = train_ensemble(x, y, x_valid=_toy(128, 1)[0], y_valid=_toy(128, 1)[1], **kw)
+    net2, _ = train_ensemble(x, y, **kw)
+    for m1, m2 in zip(net.members, net2.members):
+        for (W1, b1), (W2, b2) in zip(m1, m2):
+            assert np.array_equal(W1, W2) and np.array_equal(b1, b2)
+    # the numpy forward pass against torch's own layers with the same weights
+    (W0, b0), (W1, b1) = net.members[0]
+    with torch.no_grad():
+        ref = torch.sigmoid(torch.tanh(torch.as_tensor(x) @ torch.as_tensor(W0).T
+                                       + torch.as_tensor(b0)) @ torch.as_tensor(W1).T
+                            + torch.as_tensor(b1)).numpy()
+    assert np.abs(net.member_outputs(x)[0] - ref).max() < 1e-12
+    # it learned something: validation MSE well below the variance of the targets
+    assert max(hist["valid_mse"]) < 0.2 * float(np.var(_toy(128, 1)[1], axis=0).sum())
+    back = MLPEnsemble.from_arrays(net.to_arrays())
+    assert np.array_equal(back.member_outputs(x), net.member_outputs(x))
+    with pytest.raises(ValueError, match=r"targets y must lie in \[0, 1\]"):
+        train_ensemble(x, y + 1.0)
+    with pytest.raises(ValueError, match="the network takes 3"):
+        net.member_outputs(np.zeros((1, 4)))
+
+
+def test_material_unit_mapping_roundtrip():
+    r = SamplingRanges()
+    m = np.array([[10.0, 90.0, 200.0], [120.0, 130.0, 1000.0], [math.sqrt(1200), 110, 600]])
+    u = material_to_unit(m, r)
+    assert np.allclose(u, [[0, 0, 0], [1, 1, 1], [0.5, 0.5, 0.5]])
+    assert np.allclose(material_from_unit(u, r), m)
+
+
+# ------------------------------------------------------------------------------------------
+# estimator on a synthetic world (sequences a closed-form function of the parameters)
+
+
+def _world(P):
+    """Deformation sequences (m, 140, 21) whose amplitude and width depend on C10, k1, k2,
+    IOP and CCT (a smooth, invertible toy map; not physics)."""
+    x = DEFAULT_POSITIONS_MM
+    amp = 1.6 * (10.0 / P[:, 0]) ** 0.6 * (16.0 / P[:, 3]) ** 0.5 * (540.0 / P[:, 5])
+    width = 1.5 + 0.01 * (P[:, 1] - 90.0) + 0.001 * (P[:, 2] - 200.0)
+    tail = np.sin(np.pi * np.minimum(T_MS, 30) / 30) ** 2
+    return (amp[:, None, None] * tail[None, :, None]
+            * np.exp(-(x[None, None, :] / width[:, None, None]) ** 2))
+
+
+@pytest.fixture(scope="module")
+def toy_estimator():
+    P = latin_hypercube(60, seed=11)
+    D = _world(P)
+    opts = EstimatorOptions(n_training=3000, n_validation=300, n_members=2, epochs=40,
+                            learning_rate=1e-2, batch_size=128, hidden=(32, 32),
+                            rom_degrees=(2, 3), rom_ridges=(1e-4,), max_rank=6, cv_folds=3)
+    return build_estimator(P, D.reshape(60, -1), DEFAULT_POSITIONS_MM, T_MS, opts)
+
+
+def test_estimator_on_toy_world_saves_loads_and_estimates(toy_estimator, tmp_path):
+    est = toy_estimator
+    assert est.info["pod_rank"] >= 1 and est.info["training_seconds"] > 0
+    path = est.save(tmp_path / "e.npz")
+    back = load_estimator(path)
+    Pt = latin_hypercube(12, seed=12)
+    Dt = _world(Pt)
+    errs = []
+    for p, d in zip(Pt, Dt):
+        a = estimate_from_deformation(d, T_MS, *p[4:], iop_mmhg=p[3], estimator=est)
+        b = estimate_from_deformation(d, T_MS, *p[4:], iop_mmhg=p[3], estimator=back)
+        assert a["c10_kpa"] == pytest.approx(b["c10_kpa"], rel=1e-5)  # float32 POD modes
+        assert 10.0 <= a["c10_kpa"] <= 120.0 and 90.0 <= a["k1_kpa"] <= 130.0
+        assert a["extrapolating"] == [] and a["iop_source"] == "given"
+        errs.append(abs(a["c10_kpa"] - p[0]) / p[0])
+    # C10 drives the amplitude: it is recovered (a wrong input order or scaling would not)
+    assert np.mean(errs) < 0.15
+
+
+def test_estimator_warns_and_refuses(toy_estimator):
+    est = toy_estimator
+    p = latin_hypercube(1, seed=13)[0]
+    d = _world(p[None])[0]
+    with pytest.warns(ExtrapolationWarning, match="km_d = 49 is outside the training range"
+                                                  r" \[42, 47\]: extrapolating"):
+        r = estimate_from_deformation(d, T_MS, 49.0, p[5], p[6], iop_mmhg=p[3], estimator=est)
+    assert r["extrapolating"] == ["km_d"]
+    with pytest.warns(ExtrapolationWarning, match="unlike the training sequences"):
+        r = estimate_from_deformation(d[:, ::-1] * np.linspace(0.2, 2, 21), T_MS, *p[4:],
+                                      iop_mmhg=p[3], estimator=est)
+    assert "sequence_shape" in r["extrapolating"]
+    with pytest.raises(ValueError, match=r"shape \(140, 20\); the estimator takes \(140 frames,"
+                                         " 21 positions\\)"):
+        estimate_from_deformation(d[:, :20], T_MS, *p[4:], iop_mmhg=p[3], estimator=est)
+    # no IOP: wIOP from the time of maximum velocity (7.5 ms here: inside Eq. (1)'s range)
+    r = estimate_from_deformation(d, T_MS, *p[4:], estimator=est)
+    assert r["iop_source"] == "wIOP, Eq. (1)"
+    assert r["time_max_velocity_ms"] == pytest.approx(7.5, abs=0.02)
+    late = _world(p[None])[0][np.clip(np.arange(140) - 30, 0, None)]  # 7 ms later: 14.4 ms
+    with pytest.raises(ValueError, match="time_max_velocity_ms = 14.4.*outside the validity"):
+        estimate_from_deformation(late, T_MS, *p[4:], estimator=est)
+
+
+# ------------------------------------------------------------------------------------------
+# Corvis reader
+
+
+def _sequence(n_frames=140, rate=4330.0):
+    x = np.linspace(-5, 5, 26)
+    t = 1e3 * np.arange(n_frames) / rate
+    d = np.outer(np.sin(np.pi * np.minimum(t, 30) / 30) ** 2, np.exp(-x**2 / 4))
+    return t, x, d
+
+
+def test_corvis_json_and_csv_roundtrip(tmp_path):
+    t, x, d = _sequence()
+    seq = CorvisSequence(t, x, d, 15.0, {"km_d": 43.0, "cct_um": 540.0}, "synthetic")
+    path = write_sequence_json(tmp_path / "s.json", seq)
+    back = read_sequence(path)
+    assert np.allclose(back.deformation_mm, d, atol=1e-6) and back.iop_mmhg == 15.0
+    assert back.topography == {"km_d": 43.0, "cct_um": 540.0}
+    assert back.frame_rate_hz == pytest.approx(4330.0, rel=1e-9)
+    lines = ["# iop_mmhg = 14", "# km_d = 44.5", "# cct_um = 520",
+             "time_ms," + ",".join(f"{v:.3f}" for v in x)]
+    lines += [f"{ti:.6f}," + ",".join(f"{v:.6f}" for v in row) for ti, row in zip(t, d)]
+    (tmp_path / "s.csv").write_text("\n".join(lines) + "\n")
+    c = read_sequence(tmp_path / "s.csv")
+    assert np.allclose(c.deformation_mm, d, atol=1e-6) and c.iop_mmhg == 14.0
+    assert c.topography == {"km_d": 44.5, "cct_um": 520.0}
+    r = c.resampled(DEFAULT_POSITIONS_MM)
+    assert r.shape == (140, 21)
+    assert np.allclose(r[:, 10], d[:, np.argmin(np.abs(x))], atol=1e-6)
+
+
+def test_corvis_bad_input(tmp_path):
+    t, x, d = _sequence(139)
+    with pytest.raises(ValueError, match="139 frames: the Corvis ST records 140"):
+        CorvisSequence(t, x, d)
+    t, x, d = _sequence(140, rate=4000.0)
+    with pytest.raises(ValueError, match="frame_rate_hz = 4000: the Corvis ST records 4330"):
+        CorvisSequence(t, x, d)
+    t, x, d = _sequence()
+    with pytest.raises(ValueError, match=r"deformation_mm has shape \(140, 25\)"):
+        CorvisSequence(t, x, d[:, 1:])
+    d2 = d.copy()
+    d2[5, 5] = np.nan
+    with pytest.raises(ValueError, match="non-finite"):
+        CorvisSequence(t, x, d2)
+    narrow = CorvisSequence(t, x / 2, d)
+    with pytest.raises(ValueError, match=r"cover \[-2.5, 2.5\] mm; the estimator needs \[-4, 4\]"):
+        narrow.resampled(DEFAULT_POSITIONS_MM)
+    (tmp_path / "a.json").write_text(json.dumps({"format": "other"}))
+    with pytest.raises(ValueError, match="format = 'other'"):
+        read_sequence(tmp_path / "a.json")
+    (tmp_path / "a.txt").write_text("")
+    with pytest.raises(ValueError, match="unknown extension"):
+        read_sequence(tmp_path / "a.txt")
+
+
+# ------------------------------------------------------------------------------------------
+# the shipped estimator, sets and example
+
+
+def test_shipped_estimator_on_the_shipped_example(capsys):
+    from skcornea.cli import main
+
+    est = load_estimator()
+    assert ESTIMATOR_FILE.stat().st_size < 1_000_000
+    seq = read_sequence(EXAMPLE_SEQUENCE_FILE)
+    truth = json.loads(EXAMPLE_SEQUENCE_FILE.read_text())["truth"]
+    assert main(["material", "estimate", str(EXAMPLE_SEQUENCE_FILE)]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["iop_source"] == "given" and out["iop_mmhg"] == pytest.approx(truth["iop_mmhg"])
+    for name, (lo, hi) in (("c10_kpa", (10, 120)), ("k1_kpa", (90, 130)), ("k2", (200, 1000))):
+        assert lo <= out[name] <= hi and out[name + "_std"] >= 0
+    assert out["extrapolating"] == []
+    assert seq.deformation_mm.shape[0] == 140 and est.positions_mm.shape == (21,)
+    # a geometry outside the training ranges is warned about, not silently used
+    with pytest.warns(ExtrapolationWarning, match="cct_um = 400"):
+        main(["material", "estimate", str(EXAMPLE_SEQUENCE_FILE), "--km", "44", "--cct", "400"])
