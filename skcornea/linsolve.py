@@ -12,8 +12,8 @@ Backends
     definite the solver falls back to mtype 11.  In that mode PARDISO perturbs pivots below
     1e-13 of the largest instead of failing (MKL's default, iparm[9] = 13), so a singular matrix
     gives a large finite solution, not an error: the models check their rigid-body modes before
-    any solve.  Each mode keeps its own analysis, so switching
-    between them does not redo one; only the factor of the mode last used is kept in memory.
+    any solve.  Each mode keeps its own analysis, so switching between them does not redo
+    one; only the factor of the mode last used is kept in memory.
 ``"scipy"``
     SciPy's SuperLU, a fallback (15-40x slower on 3D P2 problems).
 
@@ -25,7 +25,8 @@ PARDISO settings
 and changes what it lists: zero-based indices (so no phase copies the pattern), the ordering,
 and the iterative refinement of the solve phase, which MKL's defaults do at every solve (two
 steps, each one more forward/backward substitution and a product with A) and which this
-package does only where PARDISO perturbed pivots (never in SPD mode).  The settings used by
+package does only where PARDISO perturbed pivots (never in SPD mode).  An optional
+mixed-precision mode factorises in single precision and refines in double.  The settings used by
 the solvers that a computation creates (e.g. :func:`skcornea.newton.solve`) can be changed for
 a block with :func:`pardiso_settings`.  ``skcornea bench solver`` measures them.
 """
@@ -47,7 +48,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 __all__ = ["DirectSolver", "LinearSolverError", "PardisoSettings", "pardiso_settings",
-           "ORDERINGS", "PRECISIONS"]
+           "MKL_DEFAULTS", "ORDERINGS", "PRECISIONS"]
 
 log = logging.getLogger(__name__)
 
