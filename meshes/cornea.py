@@ -33,7 +33,11 @@ on arcs lie on the arcs' circles.
 A layer with ``collapse=True`` (a lens: ablation volume, lenticule) may vanish:
 at footprint nodes where its thickness is below ``collapse_tolerance``
 (default :data:`COLLAPSE_TOLERANCE` = 0.1 um) all its nodes on that vertical
-line are merged with the node of its lower surface. Tetrahedra with a repeated
+line are merged with the node of its *upper* surface, so the surfaces above
+the lens (the anterior surface, a flap bed, a cap interface: the pre-operative
+geometry) stay exact and only the lens' lower surface (the post-operative bed)
+moves, by less than the tolerance (the tissue thinner than the tolerance is not
+removed). Tetrahedra with a repeated
 vertex are dropped: over a fully collapsed triangle the whole prism goes; a
 prism with one collapsed vertical edge keeps two tetrahedra (a pyramid) and one
 with two keeps one, which fill it exactly and, the diagonal rule being the same
@@ -124,7 +128,7 @@ class Layer:
     collapse : bool
         If true the layer may vanish: at footprint nodes where its thickness
         is below the builder's ``collapse_tolerance`` all its nodes on that
-        vertical line are merged with the node at its lower surface; its
+        vertical line are merged with the node at its upper surface; its
         prisms over fully collapsed triangles are dropped, and partially
         collapsed prisms keep only their non-degenerate tetrahedra (which
         fill the collapsed prism exactly and conform to their neighbours).
@@ -183,7 +187,7 @@ class LayeredMesh:
         Level of each surface: posterior (0), the layer tops, anterior (last).
     vertex : ndarray of int, shape (nlevels, nfootprint)
         Mesh vertex at each (level, footprint node); collapsed lines repeat
-        the vertex of the collapsed layer's lower surface.
+        the vertex of the collapsed layer's upper surface.
     element_triangle, element_level : ndarray of int, shape (nelements,)
         Footprint triangle and lower level of the prism each element comes from.
     collapsed : dict
@@ -462,17 +466,22 @@ def _extrude(disk: DiskTriangulation, stack: _LevelStack, tolerance) -> _Extrusi
     nl = stack.nlevels
 
     # node (level, footprint node) -> raw index, merged along collapsed lines
+    # onto the collapsed layer's top (from the top down, so that adjacent
+    # collapsed layers merge into one vertex)
     raw = np.arange(nl * n2d).reshape(nl, n2d)
-    for k, mask in collapsed.items():
+    for k in sorted(collapsed, reverse=True):
+        mask = collapsed[k]
         lo, hi = stack.starts[k], stack.starts[k + 1]
-        raw[lo + 1:hi + 1, mask] = raw[lo, mask]
+        raw[lo:hi, mask] = raw[hi, mask]
     used, vertex = np.unique(raw, return_inverse=True)
     vertex = vertex.reshape(nl, n2d)
     foot = used % n2d
-    level_lo = used // n2d
+    levels = np.repeat(np.arange(nl), n2d)
+    level_lo = np.full(used.size, nl)
+    np.minimum.at(level_lo, vertex.ravel(), levels)
     level_hi = np.zeros_like(level_lo)
-    np.maximum.at(level_hi, vertex.ravel(), np.repeat(np.arange(nl), n2d))
-    p = np.vstack((x[foot], y[foot], stack.z(x[foot], y[foot], level_lo)))
+    np.maximum.at(level_hi, vertex.ravel(), levels)
+    p = np.vstack((x[foot], y[foot], stack.z(x[foot], y[foot], used // n2d)))
 
     a, b, c = np.sort(disk.triangles, axis=0)
     ntri = a.size
@@ -557,8 +566,11 @@ def _mid_nodes(edges, disk: DiskTriangulation, stack: _LevelStack, ext: _Extrusi
     raised where needed to ``d(m) >= (d_1 + d_2) / 2 - d_min / 5`` (``d_min``
     the smaller non-zero end thickness), which keeps ``det J > 0`` in every
     tetrahedron of the layer; the layer's top surface stays exact and its
-    lower surface moves by at most ``d_min / 5`` at such mid-nodes (sub-um,
-    only next to the collapse).
+    lower surface moves up at such mid-nodes, only next to the collapse (by
+    ``0.05 d_j`` for a lens vanishing quadratically, not at all for one
+    vanishing linearly). An edge whose two ends are collapsed lies in the top
+    surface (where its ends were merged), whatever the thickness at its
+    midpoint.
 
     A vertex merged by a collapse stands for a range of levels; an edge takes
     the levels of its two ends that are closest to each other (the common
@@ -607,6 +619,11 @@ def _mid_nodes(edges, disk: DiskTriangulation, stack: _LevelStack, ext: _Extrusi
             d2 = np.where(d2 < ext.tolerance, 0.0, d2)
             dmin = np.where((d1 > 0) & (d2 > 0), np.minimum(d1, d2), np.maximum(d1, d2))
             d = np.maximum(d, 0.5 * (d1 + d2) - dmin / 5)
+            # an edge between two collapsed nodes lies where the layer is absent
+            # (its ends are merged onto the top): keep it in the top surface,
+            # whatever the thickness at its midpoint (a lens with a wall at its
+            # rim, e.g. the lenticule's base thickness, is not thin there)
+            d = np.where((d1 == 0) & (d2 == 0), 0.0, d)
             bot = top - d
         sm = same[m]
         s_low = np.minimum(s1, s2)

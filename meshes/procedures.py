@@ -9,7 +9,7 @@ Lens-shaped volumes (the PRK/LASIK ablation volume, the SMILE lenticule) are
 *collapsible* layers: their lower surface is ``s(x, y) - t(x, y)`` under the
 surface ``s`` they are cut from, and at the footprint nodes where the depth
 ``t`` is below ``collapse_tolerance`` (default 0.1 um) the layer's nodes are
-merged with the node below (see :class:`~skcornea.meshes.cornea.Layer`).
+merged with the node above, on ``s`` (see :class:`~skcornea.meshes.cornea.Layer`).
 The zone where ``t > 0`` is a circle embedded in the footprint, so the lens
 rim lies on footprint nodes.
 
