@@ -373,3 +373,25 @@ def test_shipped_estimator_on_the_shipped_example(capsys):
     # a geometry outside the training ranges is warned about, not silently used
     with pytest.warns(ExtrapolationWarning, match="cct_um = 400"):
         main(["material", "estimate", str(EXAMPLE_SEQUENCE_FILE), "--km", "44", "--cct", "400"])
+
+
+def test_benchmark_on_the_shipped_sets():
+    """The benchmark's plumbing on the shipped sets; its baseline recomputed by hand, and the
+    estimator beats the uninformed guess on C10 and k2 (the figures are `bench material`'s)."""
+    import io
+
+    from skcornea.tonometry.material import TEST_SET_FILE, benchmark_material
+
+    out = benchmark_material(stream=io.StringIO(), repeats=3)
+    test = simset.load_compact_set(TEST_SET_FILE)
+    c10, k1, k2 = test.parameters[:, 0], test.parameters[:, 1], test.parameters[:, 2]
+    base = out["mape_percent_range_centre_baseline"]
+    assert base["c10_kpa"] == pytest.approx(100 * np.mean(np.abs(math.sqrt(1200) - c10) / c10),
+                                            abs=0.01)
+    assert base["k1_kpa"] == pytest.approx(100 * np.mean(np.abs(110 - k1) / k1), abs=0.01)
+    assert base["k2"] == pytest.approx(100 * np.mean(np.abs(600 - k2) / k2), abs=0.01)
+    assert out["n_test_simulations"] == len(test.parameters) and out["test_seed"] != out[
+        "train_seed"]
+    m = out["mape_percent"]
+    assert m["c10_kpa"] < 0.5 * base["c10_kpa"] and m["k2"] < 0.75 * base["k2"]
+    assert 0 < out["rom"]["held_out_relative_error_median"] < 0.1

@@ -16,6 +16,7 @@ import json
 from pathlib import Path
 import sys
 import time
+import warnings
 
 import numpy as np
 
@@ -23,6 +24,7 @@ from skcornea.tonometry.estimator import (build_estimator, estimate_from_deforma
                                           load_estimator)
 from skcornea.tonometry.rom import fit_rom
 from skcornea.tonometry.simset import MATERIAL_NAMES, PARAMETER_NAMES, load_compact_set
+from skcornea.tonometry.wiop import ExtrapolationWarning
 
 __all__ = ["TRAIN_SET_FILE", "TEST_SET_FILE", "train_material_estimator", "benchmark_material",
            "estimate_material", "mape"]
@@ -73,8 +75,9 @@ def benchmark_material(estimator=None, train_set=None, test_set=None, retrain=Fa
 
     Besides the MAPE of the estimates, it prints that of a guess without information (the
     centre of each output range: 34.6 kPa, 110 kPa, 600 for the default ranges), so that a
-    target met by the narrowness of a range is not taken for skill, and that of the network fed
-    with the ROM's own sequences of the test parameters (its error where the ROM is exact).
+    target met by the narrowness of a range is not taken for skill, that of the network fed
+    with the ROM's own sequences of the test parameters (its error where the ROM is exact),
+    and how often each extrapolation check fired on the (in-range) test sequences.
 
     Parameters
     ----------
@@ -108,10 +111,14 @@ def benchmark_material(estimator=None, train_set=None, test_set=None, retrain=Fa
     rom_err, proj_err = rom.relative_error(test.parameters, test.snapshots)
     idx_mat = [PARAMETER_NAMES.index(n) for n in MATERIAL_NAMES]
     truth = test.parameters[:, idx_mat]
-    rows, estimates, stds = [], [], []
+    estimates, stds, flagged = [], [], {}
     for p, d in zip(test.parameters, test.deformation_mm):
-        r = estimate_from_deformation(d, test.times_ms, p[4], p[5], p[6], iop_mmhg=p[3],
-                                      estimator=est)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ExtrapolationWarning)
+            r = estimate_from_deformation(d, test.times_ms, p[4], p[5], p[6], iop_mmhg=p[3],
+                                          estimator=est)
+        for name in r["extrapolating"]:
+            flagged[name] = flagged.get(name, 0) + 1
         estimates.append([r[n] for n in MATERIAL_NAMES])
         stds.append([r[n + "_std"] for n in MATERIAL_NAMES])
     estimates, stds = np.array(estimates), np.array(stds)
@@ -128,11 +135,13 @@ def benchmark_material(estimator=None, train_set=None, test_set=None, retrain=Fa
     centre = material_from_unit(np.full((1, 3), 0.5), est.ranges)
     err_prior = mape(np.repeat(centre, len(truth), axis=0), truth)
     d0, p0 = test.deformation_mm[0], test.parameters[0]
-    t0 = time.perf_counter()
-    for _ in range(int(repeats)):
-        estimate_from_deformation(d0, test.times_ms, p0[4], p0[5], p0[6], iop_mmhg=p0[3],
-                                  estimator=est)
-    t_inf = (time.perf_counter() - t0) / int(repeats)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ExtrapolationWarning)
+        t0 = time.perf_counter()
+        for _ in range(int(repeats)):
+            estimate_from_deformation(d0, test.times_ms, p0[4], p0[5], p0[6], iop_mmhg=p0[3],
+                                      estimator=est)
+        t_inf = (time.perf_counter() - t0) / int(repeats)
     inside = np.abs(estimates - truth) <= 2 * stds
     targets = {"c10_kpa": 8.0, "k1_kpa": 30.0, "k2": 25.0}
     out = {"n_train_simulations": int(len(train.parameters)),
@@ -152,6 +161,7 @@ def benchmark_material(estimator=None, train_set=None, test_set=None, retrain=Fa
                                              for n, v in zip(MATERIAL_NAMES, err_rom_inputs)},
            "within_2_std_fraction": {n: round(float(v), 3)
                                      for n, v in zip(MATERIAL_NAMES, inside.mean(axis=0))},
+           "extrapolation_flags_on_test_set": flagged,
            "inference_ms_per_eye": round(1e3 * t_inf, 3),
            "training_seconds": est.info.get("training_seconds"),
            "rom_build_seconds": est.info.get("rom_seconds"),
