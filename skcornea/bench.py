@@ -1,4 +1,5 @@
-"""Benchmarks that print their figures: ``skcornea bench dome15`` and ``skcornea bench solver``.
+"""Benchmarks that print their figures: ``skcornea bench dome15``, ``skcornea bench solver`` and
+``skcornea bench mesh`` (:func:`mesh_benchmark`).
 
 dome15 is the cross-code case of ``shared/benchmarks/dome15/README.md``: a thick corneal
 dome, uncoupled HGO (C10 = 60 kPa, k1 = 125 kPa, k2 = 900, Abaqus/FEBio volumetric energy with
@@ -24,7 +25,7 @@ from skcornea.newton import NewtonOptions, solve
 from skcornea.units import mmhg_to_mpa
 
 __all__ = ["dome15", "dome15_model", "DOME15_PEER", "shipped_dome15_mesh", "newton_profile",
-           "compare_solver_settings"]
+           "compare_solver_settings", "mesh_benchmark", "MESH_TARGET_S"]
 
 DOME15_PEER = {
     "code": "established C++ FE code (shared/benchmarks/dome15/README.md)",
@@ -409,3 +410,127 @@ def compare_solver_settings(repeat=3, mesh_file=None, element_size=None, eye=Non
         "cpus": os.cpu_count(),
         "load_average_1min": [load_before, os.getloadavg()[0]],
     }
+
+
+# ---------------------------------------------------------------------------------------------
+# mesh generation of cohort eyes (issue 4)
+
+MESH_TARGET_S = 15.0
+"""Target wall time of one cohort eye's procedure mesh at the default size (issue 4) [s]."""
+
+
+def _expected_surfaces(eye, surf, options):
+    """Boundary set -> the surface z = f(x, y) it should lie on, for the eye's procedure."""
+    from skcornea.eye import Procedure
+    from skcornea.procedures import profiles
+
+    ant = surf.anterior
+    expected = {"anterior": ant, "posterior": surf.posterior}
+    procedure = eye.plan.procedure
+    if procedure is Procedure.PRK:
+        t = profiles.ablation_depth(eye)
+        expected["ablation_bed"] = lambda x, y: ant(x, y) - t(x, y)
+        expected["anterior_post"] = expected["ablation_bed"]  # t = 0 outside the zone
+        return expected
+    depth = 1e-3 * profiles.interface_depth_um(eye, surf, options)
+
+    def interface(x, y):
+        return ant(x, y) - depth
+
+    if procedure is Procedure.LASIK:
+        t = profiles.ablation_depth(eye, interface_depth_um=1e3 * depth)
+        expected["flap_bed"] = interface
+        expected["ablation_bed"] = lambda x, y: interface(x, y) - t(x, y)
+    else:
+        lenticule = profiles.lenticule(eye, surf, options)
+        expected["cap_interface"] = interface
+        expected["lenticule_bed"] = lambda x, y: interface(x, y) - lenticule.thickness(x, y)
+    return expected
+
+
+def mesh_benchmark(eye_ids=("R13", "R62", "R35"), options=None, log=None):
+    """Build each eye's procedure mesh as a simulation does and measure it.
+
+    For every eye: the wall time of the geometry and the procedure mesh
+    (``cornea_surfaces`` and the procedure module's ``mesh``, i.e. what
+    :func:`skcornea.procedures.simulate_procedure` builds) against
+    :data:`MESH_TARGET_S`; sizes and quality (:func:`~skcornea.meshes.quality.mesh_quality`);
+    the deviation of every level set from the surface it should lie on, at its vertices, edge
+    nodes and facet quadrature points (:func:`~skcornea.meshes.quality.height_deviation`;
+    also within the refined centre), of the limbus face from its cylinder; and the SimK of
+    the meshed (unloaded) anterior surface (:func:`skcornea.mechanics.simulated_keratometry`)
+    against the eye's K1, K2 and axis.
+
+    Parameters
+    ----------
+    eye_ids : sequence of str
+        Cohort eyes (default the paper's Table 8 eyes, PRK, LASIK, SMILE).
+    options : skcornea.eyemodel.ModelOptions, optional
+        Default: ``ModelOptions()`` (the default mesh).
+    log : callable, optional
+        Called with one human-readable line per figure.
+
+    Returns
+    -------
+    dict
+        JSON-ready figures per eye.
+    """
+    from skcornea import mechanics
+    from skcornea.cohort_data import load_eye
+    from skcornea.eyemodel import ModelOptions
+    from skcornea.geometry import cornea_surfaces
+    from skcornea.meshes.quality import height_deviation, mesh_quality, radius_deviation
+    from skcornea.procedures import procedure_module
+
+    opts = options if options is not None else ModelOptions()
+    say = log or (lambda line: None)
+    centre = 0.5 * opts.centre_diameter_mm if opts.centre_element_size_mm else None
+    eyes = {}
+    for eye_id in eye_ids:
+        eye = load_eye(eye_id)
+        module = procedure_module(eye.plan.procedure)
+        t0 = time.perf_counter()
+        surf = cornea_surfaces(eye.topography, epithelium=opts.epithelium)
+        mesh = module.mesh(eye, surf, opts)
+        seconds = time.perf_counter() - t0
+        quality = mesh_quality(mesh)
+        row = {"procedure": eye.plan.procedure.value, "seconds": seconds,
+               "under_target": seconds < MESH_TARGET_S, "elements": int(mesh.nelements),
+               "nodes": int(mesh.doflocs.shape[1]),
+               "min_scaled_jacobian": quality.min_scaled_jacobian,
+               "min_detj": quality.min_detj, "deviation_um": {}}
+        say(f"{eye_id} ({row['procedure']}): mesh in {seconds:.2f} s (target < "
+            f"{MESH_TARGET_S:g} s), {row['elements']} tet10, {row['nodes']} nodes; {quality}")
+        for name, f in _expected_surfaces(eye, surf, opts).items():
+            dev = height_deviation(mesh, name, f)
+            fig = {"vertices": 1e3 * dev.vertices_mm, "edge_nodes": 1e3 * dev.edge_nodes_mm,
+                   "quadrature": 1e3 * dev.quadrature_mm,
+                   "worst_radius_mm": float(np.hypot(*dev.worst_point[:2]))}
+            line = f"  {dev}"
+            if centre is not None:
+                inner = height_deviation(mesh, name, f, within=centre)
+                fig["quadrature_centre"] = 1e3 * inner.quadrature_mm
+                line += f"; within r <= {centre:g} mm: {fig['quadrature_centre']:.3f} um"
+            row["deviation_um"][name] = fig
+            say(line)
+        dev = radius_deviation(mesh, "limbus", surf.limbus_radius_mm)
+        row["deviation_um"]["limbus"] = {"vertices": 1e3 * dev.vertices_mm,
+                                         "edge_nodes": 1e3 * dev.edge_nodes_mm,
+                                         "quadrature": 1e3 * dev.quadrature_mm}
+        say(f"  {dev} (radius)")
+        k = mechanics.simulated_keratometry(mesh)
+        m = eye.topography.keratometry
+        axis = (k.axis_deg - m.flat_axis_deg + 90.0) % 180.0 - 90.0
+        row["simk"] = {"k1_d": k.k1_d, "k2_d": k.k2_d, "axis_deg": k.axis_deg,
+                       "dk1_d": k.k1_d - m.k1_d, "dk2_d": k.k2_d - m.k2_d, "daxis_deg": axis}
+        say(f"  SimK of the meshed anterior: K1 {k.k1_d:.4f} ({k.k1_d - m.k1_d:+.4f}) D, "
+            f"K2 {k.k2_d:.4f} ({k.k2_d - m.k2_d:+.4f}) D, axis {k.axis_deg:.2f} "
+            f"({axis:+.2f}) deg")
+        eyes[eye_id] = row
+    return {"options": {"element_size_mm": opts.element_size_mm,
+                        "centre_element_size_mm": opts.centre_element_size_mm,
+                        "centre_diameter_mm": opts.centre_diameter_mm,
+                        "divisions": opts.divisions,
+                        "collapse_tolerance_um": opts.collapse_tolerance_um},
+            "target_s": MESH_TARGET_S, "eyes": eyes,
+            "max_seconds": max(r["seconds"] for r in eyes.values())}

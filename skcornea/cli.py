@@ -7,6 +7,7 @@ or into ``--json FILE``::
     skcornea bench solver [--repeat N] [--eye R13 [--element-size H]] [--json FILE]
     skcornea bench inverse [--eyes R17,R38] [--element-size H]
     skcornea bench wiop [--iops 8,16,30] [--eye R13]
+    skcornea bench mesh [--eyes R13,R62,R35] [--element-size H] [--json FILE]
     skcornea simulate [--eye R13] [--out DIR] [--element-size H]
     skcornea cohort run [--eyes R01,R02,...] --out DIR [--quick] [--executor process|dask]
                         [--gap-model FILE|default|none]
@@ -64,6 +65,17 @@ def _bench_inverse(args):
     from skcornea.inverse import benchmark_inverse
 
     benchmark_inverse(eye_ids=args.eyes.split(","), element_size_mm=args.element_size)
+    return 0
+
+
+def _bench_mesh(args):
+    from skcornea.bench import mesh_benchmark
+    from skcornea.cohort import resolve_options
+
+    options = resolve_options(element_size_mm=args.element_size)
+    result = mesh_benchmark(args.eyes.split(","), options,
+                            log=lambda line: print(line, file=sys.stderr, flush=True))
+    _emit(result, args.json)
     return 0
 
 
@@ -492,6 +504,14 @@ def build_parser():
     w.add_argument("--c10", default="30,78,110",
                    help="C10 values [kPa] of the material check at 16 mmHg ('' to skip)")
     w.set_defaults(func=_bench_wiop)
+    ms = bsub.add_parser("mesh", help="procedure meshes of cohort eyes: build time (target"
+                         " < 15 s), quality, surface deviations at nodes and facet quadrature"
+                         " points, SimK of the meshed anterior")
+    ms.add_argument("--eyes", default="R13,R62,R35", help="cohort eyes, comma separated")
+    ms.add_argument("--element-size", type=float, help="in-plane element size [mm] (half of it"
+                    " in the central 9.5 mm; default: ModelOptions, 1.0 mm)")
+    ms.add_argument("--json", help="also write the JSON result to this file")
+    ms.set_defaults(func=_bench_mesh)
     r = bsub.add_parser("refinement", help="mesh refinement study of the post-op Km of one eye"
                         " per procedure: observed order, extrapolated value, converged size")
     r.add_argument("--eyes", default="R13,R62,R35",

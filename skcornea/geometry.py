@@ -624,6 +624,41 @@ class CorneaSurfaces:
         """Axial (z-direction) thickness anterior(x, y) - posterior(x, y) [mm]."""
         return self.anterior(x, y) - self.posterior(x, y)
 
+    def normal_thickness_mm(self, x, y, iterations=60):
+        r"""Thickness along the anterior normal [mm], as pachymetry measures it.
+
+        From the anterior point :math:`\mathbf p = (x, y, z_a(x, y))` along the inward normal
+        :math:`-\mathbf n`, the distance s to the posterior surface:
+        :math:`p_z - s n_z = z_p(p_x - s n_x, p_y - s n_y)`, solved by bisection on
+        [0, axial thickness] (the normal is tilted, so the posterior is met before the axial
+        depth on a cornea thickening towards the periphery; 60 halvings, ~1e-18 mm).  On the
+        steep periphery the axial thickness is about the normal one over the cosine of the
+        surface slope (1.5x at the limbus of an average cornea), so only this one compares
+        with peripheral pachymetry.
+        """
+        x, y = _xy(x, y)
+        n = self.anterior.normal(x, y)
+        px, py, pz = x, y, self.anterior(x, y)
+
+        def gap(t):
+            return (pz - t * n[..., 2]) - self.posterior(px - t * n[..., 0], py - t * n[..., 1])
+
+        lo = np.zeros(x.shape)
+        hi = np.asarray(self.thickness_mm(x, y), dtype=float).copy()
+        if not np.all(gap(hi) <= 0.0):
+            hi = np.where(gap(hi) <= 0.0, hi, 2.0 * hi)  # a thinning periphery
+        for _ in range(iterations):
+            mid = 0.5 * (lo + hi)
+            inside = gap(mid) > 0.0
+            lo, hi = np.where(inside, mid, lo), np.where(inside, hi, mid)
+        return 0.5 * (lo + hi)
+
+    def limbal_thickness_mm(self, n=72):
+        """Mean :meth:`normal_thickness_mm` over ``n`` points of the limbus circle [mm]."""
+        t = np.arange(n) * 2.0 * np.pi / n
+        r = self.limbus_radius_mm
+        return float(np.mean(self.normal_thickness_mm(r * np.cos(t), r * np.sin(t))))
+
     def limbus_points(self, n=360):
         """Points (2 n, 3) [mm] on the anterior and posterior limbus circles."""
         t = np.arange(n) * 2.0 * np.pi / n

@@ -1,5 +1,7 @@
 """The layered P2 cornea mesh builder against analytic and quadrature values."""
 
+import math
+
 import numpy as np
 import pytest
 from skfem import Basis, ElementTetP2, ElementVector, FacetBasis, Functional
@@ -309,3 +311,41 @@ def test_refinement_along_embedded_curves():
         triangulate_disk(6.0, 1.0, curves=curves, curve_size=2.0)
     with pytest.raises(ValueError, match="no curves"):
         triangulate_disk(6.0, 1.0, curve_size=0.2)
+
+
+def test_facet_points_and_deviation_against_facet_basis(dome):
+    """height_deviation's quadrature points are scikit-fem's facet quadrature points."""
+    from skcornea.meshes.quality import height_deviation, radius_deviation
+    m = dome.mesh
+    for name, f in (("anterior", anterior), ("posterior", posterior)):
+        dev = height_deviation(m, name, f)
+        print(f"\ndome h=0.3 {dev}")
+        assert dev.vertices_mm < 1e-12 and dev.edge_nodes_mm < 1e-12
+        assert dev.quadrature_mm == pytest.approx(deviation_at_quadrature(m, name, f), rel=1e-9)
+    lim = radius_deviation(m, "limbus", R_LIMBUS)
+    assert lim.vertices_mm < 1e-12 and lim.edge_nodes_mm < 1e-12 and lim.quadrature_mm > 0
+
+
+def test_quadratic_surfaces_are_reproduced_exactly_and_the_error_is_third_order():
+    """A paraboloid is a P2 function of (x, y): off the curved rim the facets reproduce it to
+    round-off; on the sphere the facet-quadrature error falls as h^3 (P2 interpolation)."""
+    from skcornea.meshes.quality import height_deviation
+
+    def para(x, y):
+        return -(x**2 + y**2) / (2 * R_ANT)
+
+    def para_post(x, y):
+        return -0.55 - (x**2 + y**2) / (2 * 6.5)
+
+    m = create_cornea_mesh(para, para_post, LIMBUS_DIAMETER, 0.8, divisions=2)
+    dev = height_deviation(m, "anterior", para, within=R_LIMBUS - 1.0)
+    print(f"\nparaboloid h=0.8, off the rim: {dev}")
+    assert dev.quadrature_mm < 1e-13
+    errors = []
+    for h in (0.6, 0.3):
+        m = create_cornea_mesh(anterior, posterior, LIMBUS_DIAMETER, h, divisions=2)
+        errors.append(height_deviation(m, "anterior", anterior).quadrature_mm)
+    order = math.log(errors[0] / errors[1]) / math.log(2)
+    print(f"sphere: facet quadrature deviation {1e3 * errors[0]:.3f} um (h = 0.6), "
+          f"{1e3 * errors[1]:.3f} um (h = 0.3): observed order {order:.2f}")
+    assert order > 2.5

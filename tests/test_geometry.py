@@ -286,3 +286,45 @@ def test_map_topography_grid_and_zernike():
     assert zcs.join_radius_mm == 4.0
     assert zcs.thickness_mm(0.0, 0.0) == pytest.approx(0.490, abs=1e-12)
     assert np.all(np.isfinite(zcs.limbus_points(72)))
+
+
+def test_normal_thickness_of_concentric_spheres():
+    """Concentric spheres R 7.8 / 7.3 mm: the normal thickness is 0.5 mm everywhere, while the
+    axial one grows to the limbus (the oracle is the geometry, not the code)."""
+    from skcornea.geometry import CorneaSurfaces
+
+    ant = BiconicSurface(7.8, 7.8)
+    post = BiconicSurface(7.3, 7.3, apex_z_mm=-0.5)  # centre at z = -7.8 too
+    cs = CorneaSurfaces(ant, post, 5.85, 0.5, EpitheliumHandling.NONE, 0.0, True)
+    r = np.linspace(0.0, 5.85, 12)
+    np.testing.assert_allclose(cs.normal_thickness_mm(r, 0.3 * r), 0.5, atol=1e-12)
+    assert cs.limbal_thickness_mm() == pytest.approx(0.5, abs=1e-12)
+    axial = float(cs.thickness_mm(5.85, 0.0))
+    assert axial == pytest.approx(math.sqrt(7.8**2 - 5.85**2) - math.sqrt(7.3**2 - 5.85**2)
+                                 , abs=1e-12)
+    print(f"\nconcentric spheres at the limbus: normal 0.5 mm, axial {axial:.4f} mm")
+
+
+# the documented decision on the limbal thickness of the population-default posterior
+# (docs/geometry.rst, "Limbal thickness"): thickness variation T(r) = T_c (1 + TV r^2) of
+# peripheral pachymetry, TV = 0.0088 +- 0.0020 mm^-2 (80 eyes; normal interval 0.0048-0.0128)
+TV_MEAN, TV_HIGH = 0.0088, 0.0128
+
+
+def test_default_limbal_thickness_against_the_thickness_variation_model():
+    """The decision's claim: with the Dubbelman conics continued to the limbus, the measured
+    normal thickness at the limbus (epithelium included) is above the population mean of the
+    thickness-variation model, by less than 20 %, for every cohort eye."""
+    ratios, upper = [], 0
+    for eye in load_cohort().values():
+        topo = eye.topography
+        cs = cornea_surfaces(topo, epithelium=EpitheliumHandling.NONE)
+        r = cs.limbus_radius_mm
+        mean = topo.cct_mm * (1.0 + TV_MEAN * r**2)
+        ratios.append(cs.limbal_thickness_mm() / mean)
+        upper += cs.limbal_thickness_mm() > topo.cct_mm * (1.0 + TV_HIGH * r**2)
+    ratios = np.array(ratios)
+    print(f"\nlimbal normal thickness / TV-model mean: {ratios.min():.3f}-{ratios.max():.3f} "
+          f"(median {np.median(ratios):.3f}); {upper} of {ratios.size} eyes above the normal "
+          "interval")
+    assert np.all(ratios > 1.0) and np.all(ratios < 1.2)

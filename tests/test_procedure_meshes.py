@@ -388,3 +388,43 @@ def test_smile_bad_input():
                               ("cap_thickness", 0.0, "cap_thickness")):
         with pytest.raises(ValueError, match=match):
             smile_mesh(anterior, posterior, LIMBUS_DIAMETER, 1.0, **dict(args, **{key: value}))
+
+
+def test_collapse_keeps_the_surfaces_above_the_lens_exact():
+    """With a 5 um collapse tolerance (the models' default) the lens rim nodes where
+    0 < t < 5 um merge onto the anterior surface: the pre-operative surface stays exact at
+    every node, only the lens bed (the post-op surface) moves there, by less than t."""
+    from skcornea.meshes.quality import height_deviation
+    tol = 5e-3
+    pm = prk_mesh(anterior, posterior, LIMBUS_DIAMETER, 0.5, ablation_depth=depth,
+                  zone_diameter=2 * ZONE_RADIUS, centre_size=0.25, collapse_tolerance=tol)
+    m, lm = pm.mesh, pm.layered
+    x, y = lm.disk.xy
+    thin = lm.collapsed[1] & (depth(x, y) > 0)
+    assert np.count_nonzero(thin) > 0  # there are nodes with 0 < t < tol
+    ant = height_deviation(m, "anterior", anterior)
+    bed = height_deviation(m, "ablation_bed", lambda x, y: anterior(x, y) - depth(x, y))
+    print(f"\nPRK with a 5 um collapse tolerance, {np.count_nonzero(thin)} nodes with "
+          f"0 < t < 5 um:\n  {ant}\n  {bed}")
+    assert ant.vertices_mm < 1e-12 and ant.edge_nodes_mm < 1e-12
+    assert bed.vertices_mm == pytest.approx(depth(x, y)[thin].max(), rel=1e-9)
+    assert bed.vertices_mm < tol and bed.edge_nodes_mm < tol
+
+
+def test_mesh_benchmark_of_a_cohort_eye():
+    """skcornea bench mesh on R13's quick mesh: timing against the target, exact pre-op
+    surfaces at nodes, SimK of the meshed anterior within 0.01 D of K1/K2 (axis 0.1 deg)."""
+    from skcornea.bench import MESH_TARGET_S, mesh_benchmark
+    from skcornea.cohort import resolve_options
+    lines = []
+    result = mesh_benchmark(["R13"], resolve_options(quick=True), log=lines.append)
+    print("\n" + "\n".join(lines))
+    row = result["eyes"]["R13"]
+    assert row["procedure"] == "PRK" and row["seconds"] < MESH_TARGET_S
+    for name in ("anterior", "posterior", "ablation_bed", "anterior_post"):
+        dev = row["deviation_um"][name]
+        assert dev["vertices"] < 1e-6 and dev["edge_nodes"] < 1e-6
+    assert row["deviation_um"]["limbus"]["edge_nodes"] < 1e-6
+    assert abs(row["simk"]["dk1_d"]) < 0.01 and abs(row["simk"]["dk2_d"]) < 0.01
+    assert abs(row["simk"]["daxis_deg"]) < 0.1
+    assert row["min_detj"] > 0
