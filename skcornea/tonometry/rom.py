@@ -20,7 +20,7 @@ fixed spatial positions x_j along the meridian (:func:`profile_deformation`), an
 snapshots are those resampled deformations.
 
 Amplitude and shape, regression (:class:`SequenceROM`)
------------------------------------------------------
+------------------------------------------------------
 The deformation's size varies by a factor ~3 over the sampled stiffnesses, pressures and
 thicknesses, its shape much less.  A sequence is therefore represented by
 :math:`z = (\ln\|s\|, c)`, with c the POD coefficients of the *normalised* sequence

@@ -127,6 +127,8 @@ class SimulationSetOptions:
     substeps : int
         Newmark steps per Corvis frame (0.231 ms).
 
+    Notes
+    -----
     The default (1.5 mm, 1 layer, one step per frame) is the coarse level of the refinement
     check :func:`skcornea.tonometry.airpuff.airpuff_refinement` (docs/tonometry.rst gives its
     differences).
