@@ -428,3 +428,21 @@ def test_mesh_benchmark_of_a_cohort_eye():
     assert abs(row["simk"]["dk1_d"]) < 0.01 and abs(row["simk"]["dk2_d"]) < 0.01
     assert abs(row["simk"]["daxis_deg"]) < 0.1
     assert row["min_detj"] > 0
+
+
+def test_procedure_meshes_are_deterministic():
+    """The same input gives the same mesh, node for node, with the same named sets."""
+    def build():
+        return lasik_mesh(anterior, posterior, LIMBUS_DIAMETER, 1.2, flap_thickness=FLAP_T,
+                          flap_diameter=FLAP_D, hinge_length=HINGE_L, ablation_depth=depth,
+                          zone_diameter=2 * ZONE_RADIUS, centre_size=0.6)
+    a, b = build(), build()
+    np.testing.assert_array_equal(a.mesh.t, b.mesh.t)
+    np.testing.assert_array_equal(a.mesh.doflocs, b.mesh.doflocs)
+    assert set(a.mesh.boundaries) == set(b.mesh.boundaries)
+    for name in a.mesh.boundaries:
+        np.testing.assert_array_equal(a.mesh.boundaries[name], b.mesh.boundaries[name])
+    for name in a.mesh.subdomains:
+        np.testing.assert_array_equal(a.mesh.subdomains[name], b.mesh.subdomains[name])
+    for name in a.node_sets:
+        np.testing.assert_array_equal(a.node_sets[name], b.node_sets[name])
