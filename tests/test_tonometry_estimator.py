@@ -395,3 +395,18 @@ def test_benchmark_on_the_shipped_sets():
     m = out["mape_percent"]
     assert m["c10_kpa"] < 0.5 * base["c10_kpa"] and m["k2"] < 0.75 * base["k2"]
     assert 0 < out["rom"]["held_out_relative_error_median"] < 0.1
+
+
+@pytest.mark.slow
+def test_shipped_estimator_is_reproducible(tmp_path):
+    """`skcornea tonometry train` on the shipped set, default options and seed, rebuilds the
+    shipped weights (about a minute)."""
+    from skcornea.tonometry.material import train_material_estimator
+
+    est = train_material_estimator(out=tmp_path / "e.npz")
+    shipped = load_estimator()
+    for m1, m2 in zip(est.network.members, shipped.network.members):
+        for (W1, b1), (W2, b2) in zip(m1, m2):
+            assert np.allclose(W1, W2, rtol=1e-9, atol=1e-12)
+            assert np.allclose(b1, b2, rtol=1e-9, atol=1e-12)
+    assert np.allclose(est.residual_std_unit, shipped.residual_std_unit, rtol=1e-9)
