@@ -137,8 +137,8 @@ def resolve_options(options=None, element_size_mm=None, quick=False):
     options : ModelOptions, optional
         Base options (default ``ModelOptions()``, as :func:`~skcornea.simulate.simulate_eye`).
     element_size_mm : float, optional
-        In-plane element size [mm]; as in :func:`~skcornea.simulate.simulate_eye`, the central
-        9.5 mm then get half of it.
+        In-plane element size [mm]; the finer zones scale with it
+        (:meth:`~skcornea.eyemodel.ModelOptions.with_element_size`).
     quick : bool
         Coarse mesh: ``element_size_mm`` defaults to :data:`QUICK_ELEMENT_SIZE_MM` and the
         stromal layers to :data:`QUICK_DIVISIONS`.
@@ -156,9 +156,7 @@ def resolve_options(options=None, element_size_mm=None, quick=False):
         element_size_mm = QUICK_ELEMENT_SIZE_MM
         opts = replace(opts, divisions=QUICK_DIVISIONS)
     if element_size_mm is not None:
-        h = float(element_size_mm)
-        opts = replace(opts, element_size_mm=h, centre_element_size_mm=0.5 * h,
-                       centre_diameter_mm=9.5)
+        opts = opts.with_element_size(element_size_mm)
     return opts
 
 

@@ -16,7 +16,7 @@ every modelling choice an explicit field of :class:`ModelOptions`:
 
 from dataclasses import dataclass, field
 from enum import Enum
-from typing import Optional
+from typing import Optional, Union
 
 import numpy as np
 from skfem import Basis, ElementTetP2
@@ -27,6 +27,10 @@ from skcornea.model import Model, PressureLoad
 
 __all__ = ["LimbusCondition", "FibreOrientation", "InterfaceDepth", "ModelOptions", "EyeModel", "build_eye_model",
            "surface_nodes", "cornea_fibres", "CorneaFibres"]
+
+
+AUTO = "auto"
+"""The value of an option that the procedure module chooses (see :class:`ModelOptions`)."""
 
 
 class LimbusCondition(Enum):
@@ -76,9 +80,13 @@ class ModelOptions:
         Finer in-plane size in the central zone [mm] (None: uniform).
     centre_diameter_mm : float
         Diameter of that central zone [mm].
-    curve_element_size_mm : float or None
+    curve_element_size_mm : float, None or "auto"
         Finer in-plane size along the embedded surgical curves (flap or cap rim, hinge,
-        incision, edge of the ablation or lenticule zone) [mm]; None: no extra refinement.
+        incision, edge of the ablation or lenticule zone) [mm]; None: no extra refinement;
+        ``"auto"`` (default): the procedure's own choice, ``CURVE_REFINEMENT`` times
+        ``element_size_mm`` (SMILE: 1/4; PRK and LASIK: none), taken from the refinement study
+        (:mod:`skcornea.refinement`; the SMILE post-op Km depends on the size at the cap rim
+        and lenticule edge, PRK's and LASIK's do not).
     curve_band_mm : float or None
         Half-width of that refined band [mm] (None: twice ``curve_element_size_mm``).
     divisions : int
@@ -120,7 +128,7 @@ class ModelOptions:
     element_size_mm: float = 1.0
     centre_element_size_mm: float = 0.5
     centre_diameter_mm: float = 9.5
-    curve_element_size_mm: Optional[float] = None
+    curve_element_size_mm: Union[float, str, None] = AUTO
     curve_band_mm: Optional[float] = None
     divisions: int = 3
     flap_divisions: int = 2
@@ -134,6 +142,25 @@ class ModelOptions:
     collapse_tolerance_um: float = 5.0
     interface_depth: InterfaceDepth = InterfaceDepth.STROMAL
 
+    def with_element_size(self, element_size_mm):
+        """These options on a mesh of in-plane size ``element_size_mm`` [mm].
+
+        The finer zones scale by the same factor (central zone size, surgical-curve band size
+        and width), so the grading of the mesh is kept: on the defaults, ``h`` gives the
+        central 9.5 mm ``h / 2``.  Element layers are not changed.
+        """
+        from dataclasses import replace
+
+        h = float(element_size_mm)
+        if not (np.isfinite(h) and h > 0):
+            raise ValueError(f"element_size_mm = {element_size_mm!r}: must be finite and > 0")
+        ratio = h / self.element_size_mm
+        scaled = (lambda v: v if v is None or v == AUTO else v * ratio)
+        return replace(self, element_size_mm=h,
+                       centre_element_size_mm=scaled(self.centre_element_size_mm),
+                       curve_element_size_mm=scaled(self.curve_element_size_mm),
+                       curve_band_mm=scaled(self.curve_band_mm))
+
     def __post_init__(self):
         if not (0.01 <= self.collapse_tolerance_um <= 20.0):
             raise ValueError(f"collapse_tolerance_um = {self.collapse_tolerance_um!r}:"
@@ -144,10 +171,11 @@ class ModelOptions:
                 0.02 <= self.centre_element_size_mm <= self.element_size_mm):
             raise ValueError(f"centre_element_size_mm = {self.centre_element_size_mm!r}: allowed"
                              f" [0.02, element_size_mm = {self.element_size_mm}] mm")
-        if self.curve_element_size_mm is not None and not (
-                0.02 <= self.curve_element_size_mm <= self.element_size_mm):
-            raise ValueError(f"curve_element_size_mm = {self.curve_element_size_mm!r}: allowed"
-                             f" [0.02, element_size_mm = {self.element_size_mm}] mm or None")
+        c = self.curve_element_size_mm
+        if not (c is None or c == AUTO or (
+                isinstance(c, (int, float)) and 0.02 <= c <= self.element_size_mm)):
+            raise ValueError(f"curve_element_size_mm = {c!r}: allowed [0.02, element_size_mm ="
+                             f" {self.element_size_mm}] mm, None or {AUTO!r}")
         if self.curve_band_mm is not None and not (0.0 < self.curve_band_mm <= 3.0):
             raise ValueError(f"curve_band_mm = {self.curve_band_mm!r}: allowed (0, 3] mm or None")
         if not (1 <= int(self.divisions) <= 40):

@@ -2,7 +2,8 @@
 
 One eye is simulated end to end (reference recovery, IOP, its procedure) on a family of meshes
 that refines in all directions at once: level ``(h, n)`` has in-plane element size ``h`` (the
-central 9.5 mm get ``h / 2``, as :func:`skcornea.simulate.simulate_eye` does) and ``n`` element
+finer central zone and surgical-curve band of the default mesh scaled by the same factor, see
+:meth:`MeshLevel.options`) and ``n`` element
 layers through the stroma (:attr:`skcornea.eyemodel.ModelOptions.divisions`); the default
 family :data:`DEFAULT_LEVELS` keeps ``h * n`` constant.  Flap, cap and lens layers keep their
 procedure's fixed counts (2 and 1 quadratic elements across 0.1 mm or less).
@@ -49,7 +50,7 @@ class MeshLevel:
     Attributes
     ----------
     element_size_mm : float
-        In-plane element size h [mm] (the central 9.5 mm get h / 2).
+        In-plane element size h [mm] (the finer zones of the base options scale with it).
     divisions : int
         Element layers through the stroma.
     """
@@ -71,13 +72,17 @@ class MeshLevel:
         return f"{self.element_size_mm:g}_{int(self.divisions)}"
 
     def options(self, base=None):
-        """The :class:`~skcornea.eyemodel.ModelOptions` of this level."""
+        """The :class:`~skcornea.eyemodel.ModelOptions` of this level.
+
+        Every in-plane size of ``base`` (default :class:`~skcornea.eyemodel.ModelOptions`)
+        scales with ``h`` (:meth:`~skcornea.eyemodel.ModelOptions.with_element_size`), so the
+        family refines the base mesh's grading as a whole.
+        """
         from skcornea.eyemodel import ModelOptions
 
         base = base if base is not None else ModelOptions()
-        h = float(self.element_size_mm)
-        return replace(base, element_size_mm=h, centre_element_size_mm=0.5 * h,
-                       centre_diameter_mm=9.5, divisions=int(self.divisions))
+        return replace(base.with_element_size(self.element_size_mm),
+                       divisions=int(self.divisions))
 
 
 DEFAULT_LEVELS = (MeshLevel(1.5, 2), MeshLevel(1.0, 3), MeshLevel(0.75, 4))

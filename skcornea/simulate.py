@@ -83,7 +83,8 @@ def simulate_eye(eye, out_dir=None, options=None, element_size_mm=None, progress
         Where to write ``summary.json`` and the VTU files.
     options : ModelOptions, optional
     element_size_mm : float, optional
-        Shortcut overriding ``options.element_size_mm`` (the central zone then gets half).
+        Shortcut overriding ``options.element_size_mm``; the finer zones scale with it
+        (:meth:`~skcornea.eyemodel.ModelOptions.with_element_size`).
     rsb_radius_mm : float, optional
         Radius of the RSB region [mm] (default half the optical zone).
     pictures : bool
@@ -102,8 +103,6 @@ def simulate_eye(eye, out_dir=None, options=None, element_size_mm=None, progress
     dict
         The summary (also written to ``summary.json``).
     """
-    from dataclasses import replace
-
     from skcornea.cohort_data import load_eye
     from skcornea.io import write_json, write_vtu
     from skcornea.procedures import PROCEDURES, procedure_module
@@ -114,8 +113,7 @@ def simulate_eye(eye, out_dir=None, options=None, element_size_mm=None, progress
         eye = load_eye(eye)
     opts = options or ModelOptions()
     if element_size_mm is not None:
-        opts = replace(opts, element_size_mm=element_size_mm,
-                       centre_element_size_mm=0.5 * element_size_mm, centre_diameter_mm=9.5)
+        opts = opts.with_element_size(element_size_mm)
     implemented = eye.plan is not None and eye.plan.procedure in PROCEDURES
     module = procedure_module(eye.plan.procedure) if implemented else None
     mesher = (lambda surf, o: module.mesh(eye, surf, o)) if implemented else None

@@ -38,6 +38,17 @@ def test_bad_input():
     lv = MeshLevel(1.0, 3).options()
     assert (lv.element_size_mm, lv.centre_element_size_mm, lv.divisions) == (1.0, 0.5, 3)
     assert np.isclose(lv.centre_diameter_mm, 9.5)
+    # the grading of the base options scales with h
+    from skcornea.eyemodel import ModelOptions
+    base = ModelOptions(element_size_mm=1.0, centre_element_size_mm=0.5,
+                        curve_element_size_mm=0.25, curve_band_mm=0.4)
+    lv = MeshLevel(1.5, 2).options(base)
+    assert (lv.element_size_mm, lv.centre_element_size_mm, lv.curve_element_size_mm,
+            lv.curve_band_mm, lv.divisions) == (1.5, 0.75, 0.375, pytest.approx(0.6), 2)
+    assert ModelOptions(centre_element_size_mm=None).with_element_size(2.0) \
+        .centre_element_size_mm is None
+    with pytest.raises(ValueError, match="element_size_mm"):
+        base.with_element_size(0.0)
 
 
 def test_cli_refinement_and_eyes_plumbing(monkeypatch, tmp_path, capsys):

@@ -21,6 +21,12 @@ RSB_SUBDOMAIN = "cornea"
 SEATING_PRESSURE_MMHG = 0.1
 
 
+CURVE_REFINEMENT = None
+"""In-plane size along the surgical curves / element size under
+``ModelOptions.curve_element_size_mm = "auto"``: none, the post-op Km of the refinement study
+converges without it."""
+
+
 def mesh(eye, surfaces, options):
     """The eye's mesh with subdomains ``flap``, ``ablation`` and the cut surfaces."""
     flap = eye.plan.flap
@@ -33,7 +39,7 @@ def mesh(eye, surfaces, options):
                       zone_diameter=min(t.treated_diameter_mm, flap.diameter_mm - 0.05),
                       flap_divisions=options.flap_divisions,
                       lens_divisions=options.lens_divisions,
-                      **profiles.mesh_options(options)).mesh
+                      **profiles.mesh_options(options, CURVE_REFINEMENT)).mesh
 
 
 STEPS = (

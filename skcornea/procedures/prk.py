@@ -17,6 +17,11 @@ from skcornea.procedures.steps import pressurize, remove_tissue
 OPTICAL_SURFACE_POSTOP = "anterior_post"
 RSB_SUBDOMAIN = "cornea"
 
+CURVE_REFINEMENT = None
+"""In-plane size along the surgical curves / element size under
+``ModelOptions.curve_element_size_mm = "auto"``: none, the post-op Km of the refinement study
+converges without it."""
+
 
 def mesh(eye, surfaces, options):
     """The eye's mesh with the ablation lens as subdomain ``ablation``."""
@@ -24,7 +29,7 @@ def mesh(eye, surfaces, options):
     return prk_mesh(surfaces.anterior, surfaces.posterior, 2.0 * surfaces.limbus_radius_mm,
                     options.element_size_mm, ablation_depth=t, zone_diameter=t.treated_diameter_mm,
                     lens_divisions=options.lens_divisions,
-                    **profiles.mesh_options(options)).mesh
+                    **profiles.mesh_options(options, CURVE_REFINEMENT)).mesh
 
 
 STEPS = (

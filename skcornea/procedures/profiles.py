@@ -96,14 +96,24 @@ def lenticule(eye, surfaces, options=None):
     return lenticule_for_plan(eye.plan, surfaces.anterior, _radius(eye), cap_depth_um=depth)
 
 
-def mesh_options(options):
-    """Keyword arguments of the procedure meshers from :class:`~skcornea.eyemodel.ModelOptions`."""
+def mesh_options(options, curve_refinement=None):
+    """Keyword arguments of the procedure meshers from :class:`~skcornea.eyemodel.ModelOptions`.
+
+    ``curve_refinement`` is the procedure's ``CURVE_REFINEMENT`` (ratio of the size along the
+    surgical curves to ``element_size_mm``, or None), used where
+    ``options.curve_element_size_mm`` is ``"auto"``.
+    """
+    from skcornea.eyemodel import AUTO
+
     kw = {"divisions": options.divisions,
           "collapse_tolerance": 1e-3 * options.collapse_tolerance_um}
     if options.centre_element_size_mm is not None:
         kw["centre_size"] = options.centre_element_size_mm
         kw["centre_diameter"] = options.centre_diameter_mm
-    if options.curve_element_size_mm is not None:
-        kw["curve_size"] = options.curve_element_size_mm
+    curve = options.curve_element_size_mm
+    if curve == AUTO:
+        curve = None if curve_refinement is None else curve_refinement * options.element_size_mm
+    if curve is not None:
+        kw["curve_size"] = curve
         kw["curve_width"] = options.curve_band_mm
     return kw

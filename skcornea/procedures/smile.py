@@ -17,6 +17,11 @@ from skcornea.procedures.steps import cut_remove_and_seat, pressurize
 OPTICAL_SURFACE_POSTOP = "anterior"
 RSB_SUBDOMAIN = "cornea"
 
+CURVE_REFINEMENT = 0.25
+"""In-plane size along the surgical curves / element size under
+``ModelOptions.curve_element_size_mm = "auto"``: the post-op Km depends on the in-plane size
+at the cap rim, incision and lenticule edge (refinement study, docs/verification)."""
+
 
 def mesh(eye, surfaces, options):
     """The eye's mesh with subdomains ``cap``, ``lenticule`` and the cut surfaces."""
@@ -31,7 +36,7 @@ def mesh(eye, surfaces, options):
                       incision_position=cap.incision_position_deg,
                       cap_divisions=options.flap_divisions,
                       lenticule_divisions=options.lens_divisions,
-                      **profiles.mesh_options(options)).mesh
+                      **profiles.mesh_options(options, CURVE_REFINEMENT)).mesh
 
 
 STEPS = (
