@@ -9,6 +9,8 @@ or into ``--json FILE``::
     skcornea bench wiop [--iops 8,16,30] [--eye R13]
     skcornea bench mesh [--eyes R13,R62,R35] [--element-size H] [--json FILE]
     skcornea simulate [--eye R13] [--out DIR] [--element-size H]
+    skcornea plan [--eye R13] [--target S[,C,AXIS]] [--quick] [--cylinder] [--trial]
+                  [--uncertainty] [--gap-model FILE|default|none] [--json FILE]
     skcornea cohort run [--eyes R01,R02,...] --out DIR [--quick] [--executor process|dask]
                         [--gap-model FILE|default|none]
     skcornea cohort report DIR [--gap-model FILE|default|none]
@@ -126,6 +128,61 @@ def _simulate(args):
 
     result = simulate_eye(args.eye, out_dir=args.out, element_size_mm=args.element_size,
                           progress=not args.quiet)
+    _emit(result, args.json)
+    return 0
+
+
+def _plan(args):
+    from skcornea import planning
+    from skcornea.cohort import resolve_options
+    from skcornea.cohort_data import load_eye
+    from skcornea.eye import Refraction
+
+    options = resolve_options(element_size_mm=args.element_size, quick=args.quick)
+    target = None
+    if args.target:
+        vals = [float(v) for v in args.target.split(",")]
+        if len(vals) not in (1, 3):
+            raise SystemExit(f"--target {args.target!r}: give S or S,C,AXIS (minus cylinder)")
+        target = Refraction(*(vals + [0.0, 0.0])[:3])
+    log = None if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
+    opts = planning.PlanningOptions(tolerance_d=args.tolerance, max_forward_runs=args.max_runs,
+                                    solve_cylinder=args.cylinder,
+                                    allow_unsafe=args.allow_unsafe)
+    try:
+        result = {"plan": planning.plan_treatment(args.eye, target=target, options=options,
+                                                  gap_model=args.gap_model, planning=opts,
+                                                  progress=log)}
+    except planning.PlanningError as exc:
+        print(f"skcornea plan: {exc}", file=sys.stderr)
+        return 2
+    plan = result["plan"]
+    adj = plan["adjusted"]
+    if log:
+        e = adj["entered"]
+        log(f"[{plan['eye']}] {plan['procedure']}: enter {e['sphere_D']:+.2f} "
+            f"{e['cylinder_D']:+.2f} x {e['axis_deg']:.0f} (CAD {adj['cad_um']:.1f} um) for an "
+            f"intended dKm {plan['intended_change_D']['km']:+.3f} D: predicted Km "
+            f"{adj['km_post_pred_D']:.3f} D, residual {adj['residual_D']['km']:+.3f} D, RSB "
+            f"{plan['safety']['rsb_um']:.0f} um, PTA {plan['safety']['pta_percent']:.1f} %, "
+            f"{plan['forward_runs']} forward runs")
+    if args.uncertainty:
+        e = adj["entered"]
+        eye = planning.treatment_eye(
+            load_eye(args.eye),
+            Refraction(e["sphere_D"], e["cylinder_D"], e["axis_deg"]), options,
+            calibration=plan["calibration_cad_per_t0"])
+        result["uncertainty"] = planning.km_uncertainty(eye, options, args.gap_model,
+                                                        progress=log)
+        if log:
+            u = result["uncertainty"]
+            log(f"[{plan['eye']}] predicted Km {u['km_post_pred_D']:.3f} D, 95 % interval "
+                f"[{u['interval95_D'][0]:.3f}, {u['interval95_D'][1]:.3f}] D")
+    if args.trial:
+        result["trial"] = planning.virtual_trial(args.eye, options, args.gap_model,
+                                                 progress=log)
+        if log:
+            log(planning.trial_table(result["trial"]))
     _emit(result, args.json)
     return 0
 
@@ -554,6 +611,36 @@ def build_parser():
                    " default: ModelOptions, 1.0 mm)")
     s.add_argument("--json", help="also write the JSON result to this file")
     s.set_defaults(func=_simulate)
+    pl = sub.add_parser("plan", help="treatment planning: the refraction to enter at the laser"
+                        " so that the predicted Km change is the intended one (issue 10)",
+                        description="Solves for the entered refraction (secant iteration on the"
+                        " simulator with the gap correction; CAD through the plan's profile"
+                        " calibration) and reports it with its prediction, RSB and PTA as JSON."
+                        " Solver accuracy only: the planner's benefit for patients is unproven"
+                        " (see docs/planning.rst).")
+    pl.add_argument("--eye", default="R13", help="cohort eye id (default R13)")
+    pl.add_argument("--target", help="intended post-op refraction S or S,C,AXIS (minus"
+                    " cylinder; default plano); write --target=-0.5,-0.25,90 when it starts"
+                    " with a minus sign and has commas")
+    pl.add_argument("--quick", action="store_true",
+                    help="coarse mesh (1.5 mm, 2 stromal layers), as cohort run --quick")
+    pl.add_argument("--element-size", type=float, help="in-plane element size [mm]")
+    pl.add_argument("--cylinder", action="store_true",
+                    help="also solve the astigmatic part (J0, J45) of the entered refraction")
+    pl.add_argument("--tolerance", type=float, default=0.05,
+                    help="solver accuracy on the Km change [D] (default 0.05)")
+    pl.add_argument("--max-runs", type=int, default=6, help="most forward runs (default 6)")
+    pl.add_argument("--gap-model", default="default",
+                    help="gap correction: a model file, 'default' (shipped) or 'none'")
+    pl.add_argument("--allow-unsafe", action="store_true",
+                    help="return a treatment below the RSB limit flagged instead of failing")
+    pl.add_argument("--trial", action="store_true",
+                    help="also the virtual trial: PRK, LASIK and SMILE on the same eye")
+    pl.add_argument("--uncertainty", action="store_true",
+                    help="also a 95 %% interval on the predicted Km (C10, k1, k2, IOP; four"
+                    " extra forward runs)")
+    pl.add_argument("--json", help="also write the JSON result to this file")
+    pl.set_defaults(func=_plan)
     _add_cohort_parser(sub)
     _add_gap_parser(sub)
     _add_alpins_parser(sub)
