@@ -53,6 +53,8 @@ __all__ = [
 ]
 
 _RIM_PROBES = 72
+_SPACING_POINTS = 12
+"""Data points nearest a rim probe whose spacing sets the coverage allowance there."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -127,28 +129,34 @@ def _select_zone(p, w, diameter_mm, center_mm, min_points, coverage_tolerance, w
     that the data reach the zone's rim all round.
 
     The rim is probed at ``_RIM_PROBES`` points; each must have a data point (in x, y) within
-    ``max(coverage_tolerance * radius, 1.5 * spacing)``, with ``spacing`` the median distance
-    between neighbouring points, so that sparse (mesh-node) data that do cover the zone pass
-    and data that stop short of the rim do not."""
+    ``max(coverage_tolerance * radius, 1.5 * spacing)``, with ``spacing`` the local point
+    spacing there: the median distance between neighbouring points among the
+    ``_SPACING_POINTS`` data points nearest the probe.  So sparse (mesh-node) data that do
+    cover the zone pass, data that stop short of the rim do not, and a mesh graded elsewhere
+    (finer along a surgical rim) does not change the allowance at the zone's rim."""
     cx, cy = (float(c) for c in center_mm)
     radius = 0.5 * diameter_mm
     xy = p[:, :2] - np.array([cx, cy])
     tree = cKDTree(xy)
-    if xy.shape[0] >= 2:
-        spacing = float(np.median(tree.query(xy, k=2)[0][:, 1]))
-    else:
-        spacing = 0.0
-    allowed = max(coverage_tolerance * radius, 1.5 * spacing)
     ang = np.arange(_RIM_PROBES) * (2 * np.pi / _RIM_PROBES)
     rim = radius * np.column_stack([np.cos(ang), np.sin(ang)])
-    gap = tree.query(rim)[0]
-    worst = int(np.argmax(gap))
-    if gap[worst] > allowed:
+    k = min(_SPACING_POINTS, xy.shape[0])
+    gap, near = tree.query(rim, k=k)
+    gap, near = gap.reshape(len(rim), -1), near.reshape(len(rim), -1)
+    if xy.shape[0] >= 2:
+        nn = tree.query(xy, k=2)[0][:, 1]
+        spacing = np.median(nn[near], axis=1)
+    else:
+        spacing = np.zeros(len(rim))
+    allowed = np.maximum(coverage_tolerance * radius, 1.5 * spacing)
+    excess = gap[:, 0] - allowed
+    worst = int(np.argmax(excess))
+    if excess[worst] > 0:
         raise ValueError(
             f"zone_diameter_mm = {diameter_mm:g} is larger than the data for the {what}: at the "
             f"rim point r = {radius:g} mm, {np.rad2deg(ang[worst]):.0f} deg, the nearest point is "
-            f"{gap[worst]:.3f} mm away (allowed {allowed:.3f} mm: coverage_tolerance = "
-            f"{coverage_tolerance:g}, point spacing {spacing:.3f} mm)"
+            f"{gap[worst, 0]:.3f} mm away (allowed {allowed[worst]:.3f} mm: coverage_tolerance = "
+            f"{coverage_tolerance:g}, local point spacing {spacing[worst]:.3f} mm)"
         )
     inside = np.hypot(xy[:, 0], xy[:, 1]) <= radius
     n = int(inside.sum())

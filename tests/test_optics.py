@@ -327,3 +327,24 @@ def test_sagittal_ring_bad_input():
         optics.sagittal_ring_keratometry(bad, fit_diameter_mm=3.0)
     r = optics.sagittal_ring_keratometry(p, fit_diameter_mm=3.0)
     assert r.keratometry.km_d == pytest.approx(K(7.8), abs=1e-4)
+
+
+def test_zone_coverage_uses_the_local_point_spacing():
+    """A mesh graded elsewhere (a dense ring at r = 3.2-3.6 mm, as along a SMILE cap rim) must
+    not shrink the coverage allowance at the 3 mm zone's rim, where the data are coarse; data
+    that stop short of the rim still fail."""
+    rng = np.random.default_rng(7)
+    x, y = grid(2.0, 0.13)
+    coarse = np.column_stack([x.ravel(), y.ravel()]) + 0.03 * rng.standard_normal((x.size, 2))
+    r = rng.uniform(3.2, 3.6, 6000)
+    t = rng.uniform(0, 2 * np.pi, 6000)
+    ring = np.column_stack([r * np.cos(t), r * np.sin(t)])
+    xy = np.vstack([coarse, ring])
+    p = optics.biconic_points(xy[:, 0], xy[:, 1], 7.8, 7.6)
+    f = optics.fit_biconic(p)
+    print(f"\ncoarse zone + dense ring: K1 {f.k1_d:.4f} D, K2 {f.k2_d:.4f} D")
+    assert f.k1_d == pytest.approx(337.5 / 7.8, abs=1e-6)
+    short = np.hypot(xy[:, 0], xy[:, 1])
+    keep = (short < 1.25) | (short > 3.0)
+    with pytest.raises(ValueError, match="larger than the data"):
+        optics.fit_biconic(p[keep])
