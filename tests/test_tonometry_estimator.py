@@ -397,6 +397,22 @@ def test_benchmark_on_the_shipped_sets():
     assert 0 < out["rom"]["held_out_relative_error_median"] < 0.1
 
 
+def test_shape_check_flags_sequences_of_another_mesh():
+    """The same 12 eyes on the training mesh and on the 1.0 mm / 2-layer mesh: the estimator's
+    projection-error check flags the finer mesh's sequences (unlike its own mesh's), so the
+    mesh bias is not silent."""
+    import io
+
+    from skcornea.tonometry.material import MESH_CHECK_FILES, benchmark_material
+
+    coarse, fine = (benchmark_material(test_set=f, stream=io.StringIO(), repeats=1)
+                    for f in MESH_CHECK_FILES)
+    assert coarse["test_mesh"]["element_size_mm"] == 1.5
+    assert fine["test_mesh"] == {"element_size_mm": 1.0, "divisions": 2, "substeps": 1}
+    assert coarse["extrapolation_flags_on_test_set"].get("sequence_shape", 0) <= 2
+    assert fine["extrapolation_flags_on_test_set"].get("sequence_shape", 0) >= 9
+
+
 @pytest.mark.slow
 def test_shipped_estimator_is_reproducible(tmp_path):
     """`skcornea tonometry train` on the shipped set, default options and seed, rebuilds the

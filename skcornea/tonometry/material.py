@@ -26,8 +26,8 @@ from skcornea.tonometry.rom import fit_rom
 from skcornea.tonometry.simset import MATERIAL_NAMES, PARAMETER_NAMES, load_compact_set
 from skcornea.tonometry.wiop import ExtrapolationWarning
 
-__all__ = ["TRAIN_SET_FILE", "TEST_SET_FILE", "train_material_estimator", "benchmark_material",
-           "estimate_material", "mape"]
+__all__ = ["TRAIN_SET_FILE", "TEST_SET_FILE", "MESH_CHECK_FILES", "train_material_estimator",
+           "benchmark_material", "estimate_material", "mape"]
 
 _DATA = Path(__file__).parent / "data"
 TRAIN_SET_FILE = _DATA / "airpuff_set_train.npz"
@@ -35,6 +35,11 @@ TRAIN_SET_FILE = _DATA / "airpuff_set_train.npz"
 --seed 1``)."""
 TEST_SET_FILE = _DATA / "airpuff_set_test.npz"
 """The shipped independent test simulations (``--n 25 --seed 2``)."""
+MESH_CHECK_FILES = (_DATA / "airpuff_set_meshcheck_coarse.npz",
+                    _DATA / "airpuff_set_meshcheck_fine.npz")
+"""The same 12 samples (``--n 12 --seed 3``) on the training mesh and on the 1.0 mm / 2-layer
+mesh (``--element-size 1.0 --divisions 2``): ``skcornea bench material --test-set`` on each
+shows the parameter error the training mesh causes."""
 
 
 def mape(estimate, truth):
@@ -146,7 +151,8 @@ def benchmark_material(estimator=None, train_set=None, test_set=None, retrain=Fa
     targets = {"c10_kpa": 8.0, "k1_kpa": 30.0, "k2": 25.0}
     out = {"n_train_simulations": int(len(train.parameters)),
            "n_test_simulations": int(len(test.parameters)),
-           "mesh": train.meta["options"], "test_seed": test.meta["seed"],
+           "train_mesh": train.meta["options"], "test_mesh": test.meta["options"],
+           "test_seed": test.meta["seed"],
            "train_seed": train.meta["seed"],
            "rom": {"pod_rank": int(rom.basis.rank),
                    "held_out_relative_error_median": round(float(np.median(rom_err)), 5),
