@@ -149,16 +149,17 @@ def _plan(args):
     opts = planning.PlanningOptions(tolerance_d=args.tolerance, max_forward_runs=args.max_runs,
                                     solve_cylinder=args.cylinder,
                                     allow_unsafe=args.allow_unsafe)
+    result, plan = {}, None
     try:
-        result = {"plan": planning.plan_treatment(args.eye, target=target, options=options,
-                                                  gap_model=args.gap_model, planning=opts,
-                                                  progress=log)}
+        plan = result["plan"] = planning.plan_treatment(
+            args.eye, target=target, options=options, gap_model=args.gap_model,
+            planning=opts, progress=log)
     except planning.PlanningError as exc:
+        # reported; the virtual trial (if asked for) still runs
+        result["plan_error"] = f"{type(exc).__name__}: {exc}"
         print(f"skcornea plan: {exc}", file=sys.stderr)
-        return 2
-    plan = result["plan"]
-    adj = plan["adjusted"]
-    if log:
+    adj = plan["adjusted"] if plan else None
+    if log and plan:
         e = adj["entered"]
         log(f"[{plan['eye']}] {plan['procedure']}: enter {e['sphere_D']:+.2f} "
             f"{e['cylinder_D']:+.2f} x {e['axis_deg']:.0f} (CAD {adj['cad_um']:.1f} um) for an "
@@ -166,7 +167,7 @@ def _plan(args):
             f"{adj['km_post_pred_D']:.3f} D, residual {adj['residual_D']['km']:+.3f} D, RSB "
             f"{plan['safety']['rsb_um']:.0f} um, PTA {plan['safety']['pta_percent']:.1f} %, "
             f"{plan['forward_runs']} forward runs")
-    if args.uncertainty:
+    if args.uncertainty and plan:
         e = adj["entered"]
         eye = planning.treatment_eye(
             load_eye(args.eye),
@@ -184,7 +185,7 @@ def _plan(args):
         if log:
             log(planning.trial_table(result["trial"]))
     _emit(result, args.json)
-    return 0
+    return 0 if plan else 2
 
 
 def _cohort_run(args):

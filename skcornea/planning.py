@@ -274,7 +274,7 @@ def _vector(rx):
 def _refraction(x):
     """The minus-cylinder refraction of the power vector x = (M, J0, J45) [D]."""
     c, a = PowerVector(float(x[1]), float(x[2])).refraction()
-    c = float(c)
+    c = float(c) + 0.0  # no -0.0
     a = float(a) % 180.0 if c < 0.0 else 0.0
     return Refraction(sphere_d=float(x[0]) - 0.5 * c, cylinder_d=c, axis_deg=a)
 
@@ -302,7 +302,10 @@ def intended_change(correction, refractive_index=CORNEAL_REFRACTIVE_INDEX):
 
 # --------------------------------------------------------------------------- the treatment
 def _profile_plan_eye(eye, plan):
-    return dataclasses.replace(eye, plan=plan, allow_thin_rsb=True)
+    # the planner judges the bed itself (SafetyLimits): no Eye warning for trial treatments
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ResidualStromalBedWarning)
+        return dataclasses.replace(eye, plan=plan, allow_thin_rsb=True)
 
 
 def design_depth_um(eye, options=None):
@@ -322,7 +325,8 @@ def design_depth_um(eye, options=None):
         return float(lent.profile.theoretical_central_depth_um)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ResidualStromalBedWarning)
-        prof = profiles.ablation_depth(_profile_plan_eye(eye, dataclasses.replace(plan, cad_um=None)))
+        uncalibrated = _profile_plan_eye(eye, dataclasses.replace(plan, cad_um=None))
+        prof = profiles.ablation_depth(uncalibrated)
     return float(prof.theoretical_central_depth_um)
 
 
@@ -465,8 +469,16 @@ def forward(eye, options=None, gap_model="default", work_dir=None):
         out = work_dir if work_dir is not None else os.path.join(tmp, eye.eye_id)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ResidualStromalBedWarning)
-            s = simulate_eye(eye, out_dir=out, options=options, pictures=False,
-                             gap_model=gap_model)
+            try:
+                s = simulate_eye(eye, out_dir=out, options=options, pictures=False,
+                                 gap_model=gap_model)
+            except (RuntimeError, ValueError, np.linalg.LinAlgError) as exc:
+                # a solve that fails (contact that does not settle, a SimK zone the mesh
+                # does not cover) is a failed forward run of this treatment
+                raise PlanningError(
+                    f"{eye.eye_id}: the simulation of the entered refraction "
+                    f"{_rx_text(eye.plan.refraction)} (CAD {eye.plan.cad_um:.1f} um) failed: "
+                    f"{type(exc).__name__}: {exc}") from exc
     if s["status"] != "complete":
         raise PlanningError(f"{eye.eye_id}: the simulation did not complete: {s['status']}")
     pre = _kvec(s["steps"][0]["keratometry"])
@@ -820,6 +832,20 @@ def trial_table(trial):
 
 
 # --------------------------------------------------------------------------- uncertainty
+def _perturbed_eyes(eye, m, sds):
+    """The eye with each input raised by one SD (:class:`UncertaintySDs`)."""
+    def material(**kw):
+        return dataclasses.replace(eye, material=dataclasses.replace(m, **kw))
+
+    return {
+        "c10_kpa": material(c10_kpa=m.c10_kpa * (1.0 + sds.c10_percent / 100.0)),
+        "k1_kpa": material(k1_kpa=m.k1_kpa * (1.0 + sds.k1_percent / 100.0)),
+        "k2": material(k2=m.k2 * (1.0 + sds.k2_percent / 100.0)),
+        "iop_mmhg": dataclasses.replace(eye, iop=dataclasses.replace(
+            eye.iop, value_mmhg=eye.iop.value_mmhg + sds.iop_mmhg)),
+    }
+
+
 def km_uncertainty(eye, options=None, gap_model="default", sds=None, base=None,
                    progress=None):
     r"""Interval on the predicted post-op Km from the input uncertainties, linearised.
@@ -851,16 +877,9 @@ def km_uncertainty(eye, options=None, gap_model="default", sds=None, base=None,
     if base is None:
         base = forward(eye, options, gap_model)
     m = eye.material
-    perturbed = {
-        "c10_kpa": dataclasses.replace(eye, material=dataclasses.replace(
-            m, c10_kpa=m.c10_kpa * (1.0 + sds.c10_percent / 100.0))),
-        "k1_kpa": dataclasses.replace(eye, material=dataclasses.replace(
-            m, k1_kpa=m.k1_kpa * (1.0 + sds.k1_percent / 100.0))),
-        "k2": dataclasses.replace(eye, material=dataclasses.replace(
-            m, k2=m.k2 * (1.0 + sds.k2_percent / 100.0))),
-        "iop_mmhg": dataclasses.replace(eye, iop=dataclasses.replace(
-            eye.iop, value_mmhg=eye.iop.value_mmhg + sds.iop_mmhg)),
-    }
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ResidualStromalBedWarning)
+        perturbed = _perturbed_eyes(eye, m, sds)
     contrib = {}
     for name, e in perturbed.items():
         r = forward(e, options, gap_model)
@@ -870,8 +889,12 @@ def km_uncertainty(eye, options=None, gap_model="default", sds=None, base=None,
     gm = load_model(gap_model)
     gap_sd = 0.0
     if gm is not None:
+        from skcornea.gap.effects import get_effect
+
         for e in gm.effects:
-            if e.kind == "efficacy" and np.isfinite(e.theta_se):
+            # an efficacy effect's signature is the simulated change (on its procedures)
+            if (e.kind == "efficacy" and np.isfinite(e.theta_se)
+                    and eye.plan.procedure.value in get_effect(e.name).procedures):
                 gap_sd = math.hypot(gap_sd, e.theta_se * (base.km_post_sim_d - base.km_pre_d))
     sd = math.sqrt(sum(v * v for v in contrib.values()) + gap_sd**2)
     k = base.km_post_pred_d

@@ -252,3 +252,58 @@ def test_uncertainty_finite_differences_are_nearly_linear():
         assert b / a == pytest.approx(0.5, abs=0.15), name
     lo, hi = full["interval95_D"]
     assert lo < full["km_post_pred_D"] < hi
+
+
+# --------------------------------------------------------------------------- manufactured forward
+def _manufactured_forward(efficiency, fail_for=None):
+    """A stand-in for :func:`skcornea.planning.forward`: change = efficiency * rho * (M, J)
+    plus a small quadratic term in M; raises PlanningError for procedure ``fail_for``."""
+    from skcornea.planning import ForwardResult, _vector
+
+    def fake(eye, options=None, gap_model="default", work_dir=None):
+        if fail_for is not None and eye.plan.procedure.value == fail_for:
+            raise PlanningError(f"{eye.eye_id}: the simulation failed (manufactured)")
+        x = _vector(eye.plan.refraction)
+        change = efficiency * keratometric_ratio() * x + np.array([0.01 * x[0] ** 2, 0, 0])
+        km_pre = eye.topography.keratometry.km_d
+        summary = {"rsb": {"stress_increase_percent": 10.0, "strain_increase_percent": 9.0},
+                   "steps": [{"removed_volume_mm3": 1.0}], "mesh": {}, "options": {}}
+        return ForwardResult(entered=eye.plan.refraction, cad_um=eye.plan.cad_um,
+                             km_pre_d=km_pre, km_post_sim_d=km_pre + change[0],
+                             km_post_pred_d=km_pre + change[0], change_d=change,
+                             change_sim_d=change, cylinder_post_pred_d=0.0,
+                             flat_axis_post_pred_deg=0.0, summary=summary, seconds=0.0)
+    return fake
+
+
+def test_plan_wiring_with_a_manufactured_response(monkeypatch):
+    import skcornea.planning as planning
+
+    monkeypatch.setattr(planning, "forward", _manufactured_forward(0.8))
+    r = plan_treatment("R62", options=QUICK, planning=PlanningOptions(solve_cylinder=True))
+    intended = np.array([r["intended_change_D"][k] for k in ("km", "j0", "j45")])
+    got = np.array([r["adjusted"]["change_pred_D"][k] for k in ("km", "j0", "j45")])
+    assert np.max(np.abs(got - intended)) <= 0.05
+    # the root of 0.8 rho M + 0.01 M^2 = rho M_corr (closed form), M_corr = -4.75
+    rho, m = keratometric_ratio(), -4.75
+    root = (-0.8 * rho + math.sqrt((0.8 * rho) ** 2 + 4 * 0.01 * rho * m)) / (2 * 0.01)
+    assert r["adjusted"]["entered"]["se_D"] == pytest.approx(root, abs=0.05 / (0.8 * rho))
+    assert r["adjusted"]["entered"]["cylinder_D"] == pytest.approx(-0.5 / 0.8, abs=0.08)
+    assert r["adjusted"]["entered"]["axis_deg"] == pytest.approx(150.0, abs=1e-6)
+    assert r["forward_runs"] <= 4
+    monkeypatch.setattr(planning, "forward", _manufactured_forward(0.8))
+    with pytest.raises(PlanningError, match="no convergence to 1e-05 in 2 evaluations"):
+        plan_treatment("R62", options=QUICK,
+                       planning=PlanningOptions(tolerance_d=1e-5, max_forward_runs=2))
+
+
+def test_trial_reports_a_failed_arm(monkeypatch):
+    import skcornea.planning as planning
+
+    monkeypatch.setattr(planning, "forward", _manufactured_forward(1.0, fail_for="SMILE"))
+    t = virtual_trial("R13", options=QUICK)
+    assert "error" in t["arms"]["SMILE"] and "manufactured" in t["arms"]["SMILE"]["error"]
+    assert t["arms"]["LASIK"]["flap_or_cap_um"] == 100.0  # the cohort's median flap
+    assert t["ordering_prk_lasik_smile"] is None
+    text = trial_table(t)
+    assert "SMILE" in text and "failed" in text and "not checked" in text
