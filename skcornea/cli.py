@@ -11,6 +11,7 @@ or into ``--json FILE``::
     skcornea simulate [--eye R13] [--out DIR] [--element-size H]
     skcornea plan [--eye R13] [--target S[,C,AXIS]] [--quick] [--cylinder] [--trial]
                   [--uncertainty] [--gap-model FILE|default|none] [--json FILE]
+    skcornea plan --lopo RUN_DIR [--json FILE]
     skcornea cohort run [--eyes R01,R02,...] --out DIR [--quick] [--executor process|dask]
                         [--gap-model FILE|default|none]
     skcornea cohort report DIR [--gap-model FILE|default|none]
@@ -138,6 +139,13 @@ def _plan(args):
     from skcornea.cohort_data import load_eye
     from skcornea.eye import Refraction
 
+    log = None if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
+    if args.lopo:
+        result = planning.lopo_comparison(args.lopo)
+        if log:
+            log(planning.lopo_table(result))
+        _emit(result, args.json)
+        return 0
     options = resolve_options(element_size_mm=args.element_size, quick=args.quick)
     target = None
     if args.target:
@@ -145,7 +153,6 @@ def _plan(args):
         if len(vals) not in (1, 3):
             raise SystemExit(f"--target {args.target!r}: give S or S,C,AXIS (minus cylinder)")
         target = Refraction(*(vals + [0.0, 0.0])[:3])
-    log = None if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
     opts = planning.PlanningOptions(tolerance_d=args.tolerance, max_forward_runs=args.max_runs,
                                     solve_cylinder=args.cylinder,
                                     allow_unsafe=args.allow_unsafe)
@@ -640,6 +647,10 @@ def build_parser():
     pl.add_argument("--uncertainty", action="store_true",
                     help="also a 95 %% interval on the predicted Km (C10, k1, k2, IOP; four"
                     " extra forward runs)")
+    pl.add_argument("--lopo", metavar="RUN_DIR",
+                    help="instead: the first-order leave-one-patient-out comparison of the"
+                    " planner's adjustment with what the clinic got, from a cohort run's"
+                    " eyes.csv (no simulation; e.g. validation/cohort-default-mesh)")
     pl.add_argument("--json", help="also write the JSON result to this file")
     pl.set_defaults(func=_plan)
     _add_cohort_parser(sub)
