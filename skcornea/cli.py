@@ -625,6 +625,7 @@ def build_parser():
                         " simulator with the gap correction; CAD through the plan's profile"
                         " calibration) and reports it with its prediction, RSB and PTA as JSON."
                         " Solver accuracy only: the planner's benefit for patients is unproven"
+                        " and the first-order comparison with the clinic (--lopo) finds none"
                         " (see docs/planning.rst).")
     pl.add_argument("--eye", default="R13", help="cohort eye id (default R13)")
     pl.add_argument("--target", help="intended post-op refraction S or S,C,AXIS (minus"

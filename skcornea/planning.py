@@ -75,11 +75,14 @@ ectasia risk score gives 0 points only from 300 um: Randleman et al., Ophthalmol
 (Santhiago et al., Am J Ophthalmol 2014;158:87-95, a LASIK criterion applied to SMILE's cap +
 lenticule and PRK's ablation by analogy).
 
-Not shown here
---------------
-That planning helps: the leave-one-patient-out comparison of the proposed adjustment with
-what the clinic got (the issue's second acceptance line) is not done.  This module solves the
-model's own equation; it says nothing yet about patients.
+Against the clinic
+------------------
+:func:`lopo_comparison` compares, leave one patient out and to first order (proportional
+response, no new simulation), the adjustment the planner proposes with what the clinic got.
+On the default-mesh cohort run it finds that the adjustments would have moved the clinic's
+change further from the intended one (``docs/planning.rst``).  That planning helps is not
+shown; the full comparison (the nonlinear planning solve per eye, model refitted per fold)
+is not done.
 """
 
 from __future__ import annotations
@@ -718,8 +721,8 @@ def plan_treatment(eye, target=None, options=None, gap_model="default", planning
         "options": runs[0].summary["options"],
         "wall_s": time.perf_counter() - t_start,
         "evidence": ("solver accuracy only: the benefit of the adjustment for patients is "
-                     "unproven until the leave-one-patient-out comparison with the clinic is "
-                     "done (issue 10)"),
+                     "unproven; the first-order leave-one-patient-out comparison with the "
+                     "clinic (skcornea plan --lopo) finds none (docs/planning.rst)"),
     }
     if flags["rsb_unsafe"] and not planning.allow_unsafe:
         raise UnsafeTreatmentError(
@@ -1005,6 +1008,10 @@ def lopo_comparison(run_dir, refractive_index=CORNEAL_REFRACTIVE_INDEX,
                          "rms_D": float(np.sqrt(np.mean(v * v)))}
         out["corr_scale_planner_vs_ideal"] = (float(np.corrcoef(a, a_star)[0, 1])
                                               if len(sel) > 2 else None)
+        out["clinic_change_over_intended_mean"] = float(np.mean(
+            [e["change_meas_D"] / e["change_intended_D"] for e in sel]))
+        out["pred_change_over_intended_mean"] = float(np.mean(
+            [e["change_pred_D"] / e["change_intended_D"] for e in sel]))
         return out
 
     procs = {p: stats([e for e in eyes if e["procedure"] == p])
@@ -1019,12 +1026,14 @@ def lopo_comparison(run_dir, refractive_index=CORNEAL_REFRACTIVE_INDEX,
 def lopo_table(result):
     """A text table of :func:`lopo_comparison` per procedure."""
     lines = [f"{'':6} {'n':>3} {'clinic error (nominal)':>24} {'planned (proportional)':>24}"
-             f" {'corr(a, a*)':>11}",
+             f" {'corr(a, a*)':>11} {'meas/int':>8} {'pred/int':>8}",
              f"{'':6} {'':>3} {'mean +- SD, RMS [D]':>24} {'mean +- SD, RMS [D]':>24}"]
     for p, s in result["procedures"].items():
         n0, n1 = s["nominal"], s["planned"]
         c = s["corr_scale_planner_vs_ideal"]
         lines.append(f"{p:6} {s['n']:3d} {n0['mean_D']:+8.2f} +- {n0['sd_D']:.2f}, {n0['rms_D']:.2f}"
                      f"   {n1['mean_D']:+8.2f} +- {n1['sd_D']:.2f}, {n1['rms_D']:.2f}"
-                     f"   {'' if c is None else f'{c:+.2f}':>9}")
+                     f"   {'' if c is None else f'{c:+.2f}':>9}"
+                     f" {s['clinic_change_over_intended_mean']:8.2f}"
+                     f" {s['pred_change_over_intended_mean']:8.2f}")
     return "\n".join(lines)
