@@ -615,7 +615,7 @@ def build_parser():
     s.add_argument("--eye", default="R13", help="cohort eye id (default: the example eye R13)")
     s.add_argument("--out", help="output folder (JSON summary, VTU file)")
     s.add_argument("--element-size", type=float,
-                   help="in-plane element size [mm] (half of it in the central 9.5 mm;"
+                   help="in-plane element size [mm] (the finer zones scale with it;"
                    " default: ModelOptions, 1.0 mm)")
     s.add_argument("--json", help="also write the JSON result to this file")
     s.set_defaults(func=_simulate)

@@ -23,6 +23,7 @@ import logging
 import os
 import re
 import time
+import sys
 
 import numpy as np
 
@@ -85,6 +86,8 @@ def simulate_eye(eye, out_dir=None, options=None, element_size_mm=None, progress
     element_size_mm : float, optional
         Shortcut overriding ``options.element_size_mm``; the finer zones scale with it
         (:meth:`~skcornea.eyemodel.ModelOptions.with_element_size`).
+    progress : bool
+        Print one line per step (Km, Newton iterations, time) on stderr.
     rsb_radius_mm : float, optional
         Radius of the RSB region [mm] (default half the optical zone).
     pictures : bool
@@ -121,7 +124,7 @@ def simulate_eye(eye, out_dir=None, options=None, element_size_mm=None, progress
     em = build_eye_model(eye, opts, mesher=mesher)
     if progress:
         print(f"[{eye.eye_id}] model: {em.mesh.t.shape[1]} elements,"
-              f" {em.mesh.doflocs.shape[1]} nodes", flush=True)
+              f" {em.mesh.doflocs.shape[1]} nodes", file=sys.stderr, flush=True)
     state = SurgeryState(eye_model=em)
     steps = module.STEPS if implemented else (pressurize,)
     fields, states, optical = [], [], []
@@ -133,7 +136,8 @@ def simulate_eye(eye, out_dir=None, options=None, element_size_mm=None, progress
         optical.append(state.surface)
         if progress:
             print(f"[{eye.eye_id}] {rec.name}: Km {rec.keratometry.km_d:.3f} D,"
-                  f" {rec.newton_iterations} Newton iterations, {rec.seconds:.1f} s", flush=True)
+                  f" {rec.newton_iterations} Newton iterations, {rec.seconds:.1f} s", file=sys.stderr,
+                  flush=True)
 
     radius = rsb_radius_mm if rsb_radius_mm is not None else (
         0.5 * eye.plan.optical_zone_mm if eye.plan is not None else 3.25)

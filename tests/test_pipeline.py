@@ -147,3 +147,19 @@ def test_step_lines_report_contact_only_for_contact_steps():
     first, second = step_lines(summary, axis=True)
     assert "Km 43.500 D" in first and "at 10.0 deg" in first and "penetration" not in first
     assert "penetration 0.020 um" in second and "22.30 kPa" in second
+
+
+def test_cli_simulate_prints_progress_on_stderr_and_only_json_on_stdout(capsys):
+    """``skcornea simulate``: one progress line per step on stderr, the summary as the whole
+    of stdout (machine-readable)."""
+    import json
+
+    from skcornea.cli import main
+
+    assert main(["simulate", "--eye", "R13", "--element-size", "1.5"]) == 0
+    out, err = capsys.readouterr()
+    summary = json.loads(out)
+    assert summary["eye"] == "R13" and summary["status"] == "complete"
+    lines = [ln for ln in err.splitlines() if ln.startswith("[R13]")]
+    assert len(lines) == 1 + len(summary["steps"])
+    assert f"Km {summary['steps'][-1]['keratometry']['km_d']:.3f} D" in lines[-1]
