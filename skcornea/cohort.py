@@ -162,7 +162,7 @@ def resolve_options(options=None, element_size_mm=None, quick=False):
 
 def _options_dict(opts):
     # the same form as simulate_eye's summary["options"]
-    return {k: (v.value if hasattr(v, "value") else v) for k, v in opts.__dict__.items()}
+    return opts.as_dict()
 
 
 @dataclass(frozen=True)

@@ -142,6 +142,10 @@ class ModelOptions:
     collapse_tolerance_um: float = 5.0
     interface_depth: InterfaceDepth = InterfaceDepth.STROMAL
 
+    def as_dict(self):
+        """The options as plain JSON values (enums by their value), as run files record them."""
+        return {k: (v.value if hasattr(v, "value") else v) for k, v in self.__dict__.items()}
+
     def with_element_size(self, element_size_mm):
         """These options on a mesh of in-plane size ``element_size_mm`` [mm].
 

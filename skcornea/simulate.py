@@ -157,7 +157,7 @@ def simulate_eye(eye, out_dir=None, options=None, element_size_mm=None, progress
                    "pre-operative state only: this procedure is not implemented yet (issue 6)"),
         "mesh": {"elements": int(em.mesh.t.shape[1]), "nodes": int(em.mesh.doflocs.shape[1]),
                  "subdomains": {k: int(len(v)) for k, v in (em.mesh.subdomains or {}).items()}},
-        "options": {k: (v.value if hasattr(v, "value") else v) for k, v in opts.__dict__.items()},
+        "options": opts.as_dict(),
         "iop_mmhg": float(eye.iop.value_mmhg),
         "material": {"c10_kpa": eye.material.c10_kpa, "k1_kpa": eye.material.k1_kpa,
                      "k2": eye.material.k2},
