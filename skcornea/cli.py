@@ -12,7 +12,8 @@ or into ``--json FILE``::
     skcornea simulate [--eye R13] [--out DIR] [--element-size H]
     skcornea plan [--eye R13] [--target S[,C,AXIS]] [--quick] [--cylinder] [--trial]
                   [--uncertainty] [--gap-model FILE|default|none] [--json FILE]
-    skcornea plan --lopo RUN_DIR [--json FILE]
+    skcornea plan --eyes R21,R22,...|visible --out DIR [--quick] [--allow-unsafe]
+    skcornea plan --lopo RUN_DIR [--nonlinear DIR [--quick]] [--json FILE]
     skcornea cohort run [--eyes R01,R02,...] --out DIR [--quick] [--executor process|dask]
                         [--gap-model FILE|default|none]
     skcornea cohort report DIR [--gap-model FILE|default|none]
@@ -142,29 +143,65 @@ def _simulate(args):
     return 0
 
 
+def _plan_eye_ids(spec):
+    """Eye ids of ``plan --eyes``: a comma-separated list, ``visible`` (the eyes with a
+    measured post-op Km) or ``all``."""
+    from skcornea.cohort_data import cohort_ids, withheld_ids
+
+    if spec == "all":
+        return list(cohort_ids())
+    if spec == "visible":
+        return [e for e in cohort_ids() if e not in set(withheld_ids())]
+    ids = [e.strip() for e in spec.split(",") if e.strip()]
+    unknown = [e for e in ids if e not in set(cohort_ids())]
+    if unknown:
+        raise SystemExit(f"--eyes: {unknown} are not cohort eyes (R01 ... R68, 'visible', 'all')")
+    return ids
+
+
 def _plan(args):
     from skcornea import planning
     from skcornea.cohort import resolve_options
     from skcornea.cohort_data import load_eye
     from skcornea.eye import Refraction
 
+    from skcornea import planning_cohort
+
     log = None if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
+    options = resolve_options(element_size_mm=args.element_size, quick=args.quick)
+    opts = planning.PlanningOptions(tolerance_d=args.tolerance, max_forward_runs=args.max_runs,
+                                    solve_cylinder=args.cylinder,
+                                    allow_unsafe=args.allow_unsafe)
+    if args.nonlinear and not args.lopo:
+        raise SystemExit("--nonlinear DIR goes with --lopo RUN_DIR")
     if args.lopo:
-        result = planning.lopo_comparison(args.lopo)
+        if args.nonlinear:
+            result = planning_cohort.plan_lopo(args.lopo, args.nonlinear, options=options,
+                                               planning=opts, progress=log)
+        else:
+            result = planning_cohort.lopo_comparison(args.lopo)
         if log:
-            log(planning.lopo_table(result))
+            log(planning_cohort.lopo_table(result))
         _emit(result, args.json)
         return 0
-    options = resolve_options(element_size_mm=args.element_size, quick=args.quick)
     target = None
     if args.target:
         vals = [float(v) for v in args.target.split(",")]
         if len(vals) not in (1, 3):
             raise SystemExit(f"--target {args.target!r}: give S or S,C,AXIS (minus cylinder)")
         target = Refraction(*(vals + [0.0, 0.0])[:3])
-    opts = planning.PlanningOptions(tolerance_d=args.tolerance, max_forward_runs=args.max_runs,
-                                    solve_cylinder=args.cylinder,
-                                    allow_unsafe=args.allow_unsafe)
+    if args.eyes:
+        if not args.out:
+            raise SystemExit("--eyes: give --out DIR for the per-eye plans")
+        if args.trial or args.uncertainty:
+            raise SystemExit("--eyes: --trial and --uncertainty are for one --eye")
+        result = planning_cohort.plan_eyes(_plan_eye_ids(args.eyes), args.out, options=options,
+                                           gap_model=args.gap_model, planning=opts,
+                                           target=target, progress=log)
+        if log:
+            log(planning_cohort.plans_table(result))
+        _emit(result, args.json)
+        return 0 if result["converged"] == result["n"] else 1
     result, plan = {}, None
     try:
         plan = result["plan"] = planning.plan_treatment(
@@ -514,8 +551,12 @@ def _bench_material(args):
 def _bench_airpuff(args):
     from skcornea.tonometry.airpuff import airpuff_refinement
 
-    airpuff_refinement(eye_id=args.eye, levels=args.levels, substeps=[
-        int(v) for v in args.substeps.split(",")], estimate=not args.no_estimate)
+    out = airpuff_refinement(eye_id=args.eye, levels=args.levels, substeps=[
+        int(v) for v in args.substeps.split(",")], estimate=not args.no_estimate,
+        cache_dir=args.cache)
+    if args.json:
+        with open(args.json, "w") as fh:
+            fh.write(json.dumps(out, indent=2) + "\n")
     return 0
 
 
@@ -681,6 +722,9 @@ def build_parser():
                     help="Newmark steps per frame compared on the coarsest mesh (default 1,2)")
     ap.add_argument("--no-estimate", action="store_true",
                     help="do not apply the shipped material estimator to each run")
+    ap.add_argument("--cache", help="folder keeping each run (read back by later calls: several"
+                    " series share their levels, a killed study resumes)")
+    ap.add_argument("--json", help="also write the JSON result to this file")
     ap.set_defaults(func=_bench_airpuff)
 
     s = sub.add_parser("simulate", help="simulate one eye: reference geometry, IOP, surgery, SimK")
@@ -700,6 +744,10 @@ def build_parser():
                         " and the first-order comparison with the clinic (--lopo) finds none"
                         " (see docs/planning.rst).")
     pl.add_argument("--eye", default="R13", help="cohort eye id (default R13)")
+    pl.add_argument("--eyes", help="instead: plan several eyes into --out DIR, one JSON each"
+                    " and plans.csv (resumable): comma-separated ids, 'visible' (measured"
+                    " post-op) or 'all'; exit status 1 unless every eye converged")
+    pl.add_argument("--out", help="folder of the per-eye plans of --eyes")
     pl.add_argument("--target", help="intended post-op refraction S or S,C,AXIS (minus"
                     " cylinder; default plano); write --target=-0.5,-0.25,90 when it starts"
                     " with a minus sign and has commas")
@@ -724,6 +772,10 @@ def build_parser():
                     help="instead: the first-order leave-one-patient-out comparison of the"
                     " planner's adjustment with what the clinic got, from a cohort run's"
                     " eyes.csv (no simulation; e.g. validation/cohort-default-mesh)")
+    pl.add_argument("--nonlinear", metavar="DIR",
+                    help="with --lopo: also solve the plan of every visible eye of the run with"
+                    " its fold's gap model (on the mesh of --quick/--element-size, which"
+                    " should be the run's) into DIR (resumable) and compare those")
     pl.add_argument("--json", help="also write the JSON result to this file")
     pl.set_defaults(func=_plan)
     _add_cohort_parser(sub)

@@ -77,12 +77,11 @@ lenticule and PRK's ablation by analogy).
 
 Against the clinic
 ------------------
-:func:`lopo_comparison` compares, leave one patient out and to first order (proportional
-response, no new simulation), the adjustment the planner proposes with what the clinic got.
-On the default-mesh cohort run it finds that the adjustments would have moved the clinic's
-change further from the intended one (``docs/planning.rst``).  That planning helps is not
-shown; the full comparison (the nonlinear planning solve per eye, model refitted per fold)
-is not done.
+:mod:`skcornea.planning_cohort` plans many eyes (:func:`~skcornea.planning_cohort.plan_eyes`)
+and compares, leave one patient out, the adjustment the planner proposes with what the clinic
+got (:func:`~skcornea.planning_cohort.lopo_comparison`: to first order from a cohort run;
+:func:`~skcornea.planning_cohort.plan_lopo`: with the planning solve of every eye under its
+fold's gap model).  That planning helps is not shown (``docs/planning.rst``).
 """
 
 from __future__ import annotations
@@ -107,8 +106,7 @@ __all__ = ["PlanningError", "UnsafeTreatmentError", "SafetyLimits", "PlanningOpt
            "UncertaintySDs", "DEFAULT_FLAP", "DEFAULT_CAP", "DEFAULT_TRANSITION_ZONE_MM",
            "keratometric_ratio", "correction_refraction", "intended_change", "design_depth_um",
            "treatment_eye", "safety", "ForwardResult", "forward", "SecantResult",
-           "secant_solve", "plan_treatment", "virtual_trial", "trial_table", "km_uncertainty",
-           "lopo_comparison", "lopo_table"]
+           "secant_solve", "plan_treatment", "virtual_trial", "trial_table", "km_uncertainty"]
 
 
 class PlanningError(RuntimeError):
@@ -649,7 +647,7 @@ def plan_treatment(eye, target=None, options=None, gap_model="default", planning
         No convergence; :class:`UnsafeTreatmentError` for an unsafe bed (unless
         ``planning.allow_unsafe``).
     """
-    from skcornea.gap.model import load_model
+    from skcornea.gap.model import load_model, model_parameters
 
     t_start = time.perf_counter()
     eye = _resolve(eye)
@@ -705,7 +703,8 @@ def plan_treatment(eye, target=None, options=None, gap_model="default", planning
         "tolerance_D": planning.tolerance_d,
         "calibration_cad_per_t0": float(calibration),
         "gap_model": None if gm is None else {"model_id": gm.model_id,
-                                             "effects": [e.name for e in gm.effects]},
+                                             "effects": [e.name for e in gm.effects],
+                                             "parameters": model_parameters(gm)},
         "nominal": {"cad_um": float(nominal_eye.plan.cad_um), **runs[0].to_dict(),
                     "residual_D": dict(zip(("km", "j0", "j45"),
                                            map(float, runs[0].change_d - intended)))},
@@ -721,8 +720,8 @@ def plan_treatment(eye, target=None, options=None, gap_model="default", planning
         "options": runs[0].summary["options"],
         "wall_s": time.perf_counter() - t_start,
         "evidence": ("solver accuracy only: the benefit of the adjustment for patients is "
-                     "unproven; the first-order leave-one-patient-out comparison with the "
-                     "clinic (skcornea plan --lopo) finds none (docs/planning.rst)"),
+                     "unproven; the leave-one-patient-out comparison with the clinic "
+                     "(skcornea plan --lopo) finds none (docs/planning.rst)"),
     }
     if flags["rsb_unsafe"] and not planning.allow_unsafe:
         raise UnsafeTreatmentError(
@@ -908,132 +907,3 @@ def km_uncertainty(eye, options=None, gap_model="default", sds=None, base=None,
             "sds": dataclasses.asdict(sds),
             "method": "one-sided finite differences over +1 SD, independent inputs, "
                       f"{len(perturbed)} extra forward runs"}
-
-
-# --------------------------------------------------------------------------- against the clinic
-def lopo_comparison(run_dir, refractive_index=CORNEAL_REFRACTIVE_INDEX,
-                    effect="treatment_efficacy"):
-    r"""Leave-one-patient-out comparison of the planner's adjustment with what the clinic got,
-    to first order, from a cohort run (no new simulation).
-
-    For every visible eye of the run (measured post-op Km), the gap effect is refitted on the
-    eyes of the *other* patients (:func:`skcornea.gap.fit.fit_effect`; the shipped model's
-    effect by default), giving the predicted change :math:`\Delta K_{pred} = (1 + \hat f)
-    \Delta K_{sim}`.  To first order (model and eye responding in proportion to the entered
-    correction, the secant through "no treatment, no change" that :func:`plan_treatment`
-    starts from), the planner scales the entered correction by
-    :math:`a = \Delta K_{int} / \Delta K_{pred}`, while the scaling that would have given the
-    clinic's eye the intended change is :math:`a^* = \Delta K_{int} / \Delta K_{meas}`
-    (:math:`\Delta K_{meas}` = measured post - pre Km).  Reported per procedure: the clinic's
-    error :math:`\Delta K_{meas} - \Delta K_{int}` (nominal treatment) and the error of the
-    planned one under the same proportional response, :math:`a\,\Delta K_{meas} -
-    \Delta K_{int}`, with the correlation of a and a*.
-
-    This is a linearised proxy: the clinic's response to a treatment it did not give is not
-    observable, and the proportional response is an assumption (a nomogram's).  The
-    planner's own nonlinear solve is not run here.
-
-    Parameters
-    ----------
-    run_dir : path
-        A cohort run folder with ``eyes.csv`` (:mod:`skcornea.cohort`), e.g. the committed
-        ``validation/cohort-default-mesh``.
-
-    Returns
-    -------
-    dict
-        ``eyes`` (per eye) and ``procedures`` (per procedure and overall: n, mean, SD and RMS
-        of both errors, correlation of a and a*).
-    """
-    import csv
-    from pathlib import Path
-
-    from skcornea.gap.data import GapData, patient_of
-    from skcornea.gap.effects import get_effect
-    from skcornea.gap.fit import fit_effect
-
-    path = Path(run_dir) / "eyes.csv"
-    if not path.is_file():
-        raise ValueError(f"run_dir = {str(run_dir)!r}: no eyes.csv (a `skcornea cohort run` "
-                         "folder)")
-    with open(path, newline="", encoding="utf-8") as fh:
-        rows = [r for r in csv.DictReader(fh)
-                if r.get("status") == "complete" and r.get("km_post_meas_D")]
-    if len(rows) < 6:
-        raise ValueError(f"{path}: {len(rows)} complete eyes with a measured post-op Km; the "
-                         "comparison needs at least 6")
-
-    def col(name):
-        return np.array([float(r[name]) for r in rows])
-
-    km_pre_sim, km_post_sim = col("km_pre_sim_D"), col("km_post_sim_D")
-    eff = get_effect(effect)
-    data = GapData(eye=[r["eye"] for r in rows], patient=[patient_of(r["eye"]) for r in rows],
-                   procedure=[r["procedure"] for r in rows], se_D=col("se_D"),
-                   km_pre_sim=km_pre_sim, km_post_sim=km_post_sim,
-                   km_post_meas=col("km_post_meas_D"), km_pre_meas=col("km_pre_meas_D"),
-                   # an efficacy effect's signature: the simulated change (on its procedures)
-                   signatures={eff.name: np.where(
-                       np.isin([r["procedure"] for r in rows], eff.procedures),
-                       km_post_sim - km_pre_sim, 0.0)})
-    rho = keratometric_ratio(refractive_index)
-    eyes = []
-    for i, r in enumerate(rows):
-        train = data.subset(data.patient != data.patient[i])
-        f = fit_effect(eff, train).theta
-        d_sim = km_post_sim[i] - km_pre_sim[i]
-        d_pred = d_sim + f * float(data.signatures[eff.name][i])
-        rx = Refraction(float(r["sphere_D"]), float(r["cylinder_D"]), float(r["axis_deg"]))
-        d_int = float(intended_change(rx, refractive_index)[0])
-        d_meas = float(data.km_post_meas[i] - data.km_pre_meas[i])
-        a = d_int / d_pred
-        eyes.append({"eye": r["eye"], "patient": str(data.patient[i]),
-                     "procedure": r["procedure"], "se_D": float(data.se_D[i]),
-                     "f_lopo": float(f), "change_intended_D": d_int,
-                     "change_sim_D": float(d_sim), "change_pred_D": float(d_pred),
-                     "change_meas_D": d_meas, "scale_planner": float(a),
-                     "scale_clinic_ideal": d_int / d_meas,
-                     "adjustment_se_D": float((a - 1.0) * rx.spherical_equivalent_d),
-                     "error_nominal_D": d_meas - d_int,
-                     "error_planned_D": a * d_meas - d_int})
-
-    def stats(sel):
-        e0 = np.array([e["error_nominal_D"] for e in sel])
-        e1 = np.array([e["error_planned_D"] for e in sel])
-        a = np.array([e["scale_planner"] for e in sel])
-        a_star = np.array([e["scale_clinic_ideal"] for e in sel])
-        out = {"n": len(sel), "patients": len({e["patient"] for e in sel})}
-        for name, v in (("nominal", e0), ("planned", e1)):
-            out[name] = {"mean_D": float(v.mean()), "sd_D": float(v.std(ddof=1)),
-                         "rms_D": float(np.sqrt(np.mean(v * v)))}
-        out["corr_scale_planner_vs_ideal"] = (float(np.corrcoef(a, a_star)[0, 1])
-                                              if len(sel) > 2 else None)
-        out["clinic_change_over_intended_mean"] = float(np.mean(
-            [e["change_meas_D"] / e["change_intended_D"] for e in sel]))
-        out["pred_change_over_intended_mean"] = float(np.mean(
-            [e["change_pred_D"] / e["change_intended_D"] for e in sel]))
-        return out
-
-    procs = {p: stats([e for e in eyes if e["procedure"] == p])
-             for p in ("PRK", "LASIK", "SMILE") if any(e["procedure"] == p for e in eyes)}
-    procs["All"] = stats(eyes)
-    return {"run_dir": str(run_dir), "effect": eff.name, "rho": rho,
-            "scheme": "leave one patient out (the effect refitted without the eye's patient)",
-            "assumption": "model and eye respond in proportion to the entered correction",
-            "eyes": eyes, "procedures": procs}
-
-
-def lopo_table(result):
-    """A text table of :func:`lopo_comparison` per procedure."""
-    lines = [f"{'':6} {'n':>3} {'clinic error (nominal)':>24} {'planned (proportional)':>24}"
-             f" {'corr(a, a*)':>11} {'meas/int':>8} {'pred/int':>8}",
-             f"{'':6} {'':>3} {'mean +- SD, RMS [D]':>24} {'mean +- SD, RMS [D]':>24}"]
-    for p, s in result["procedures"].items():
-        n0, n1 = s["nominal"], s["planned"]
-        c = s["corr_scale_planner_vs_ideal"]
-        lines.append(f"{p:6} {s['n']:3d} {n0['mean_D']:+8.2f} +- {n0['sd_D']:.2f}, {n0['rms_D']:.2f}"
-                     f"   {n1['mean_D']:+8.2f} +- {n1['sd_D']:.2f}, {n1['rms_D']:.2f}"
-                     f"   {'' if c is None else f'{c:+.2f}':>9}"
-                     f" {s['clinic_change_over_intended_mean']:8.2f}"
-                     f" {s['pred_change_over_intended_mean']:8.2f}")
-    return "\n".join(lines)

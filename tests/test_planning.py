@@ -337,7 +337,7 @@ def _synthetic_run(path, f_true=0.2, outlier=None):
 
 
 def test_lopo_comparison_recovers_a_known_efficacy(tmp_path):
-    from skcornea.planning import lopo_comparison, lopo_table
+    from skcornea.planning_cohort import lopo_comparison, lopo_table
 
     r = lopo_comparison(_synthetic_run(tmp_path / "run"))
     for e in r["eyes"]:
@@ -351,7 +351,7 @@ def test_lopo_comparison_recovers_a_known_efficacy(tmp_path):
 
 
 def test_lopo_comparison_leaves_the_patient_out(tmp_path):
-    from skcornea.planning import lopo_comparison
+    from skcornea.planning_cohort import lopo_comparison
 
     r = lopo_comparison(_synthetic_run(tmp_path / "run", f_true=0.1, outlier="P01"))
     by_eye = {e["eye"]: e for e in r["eyes"]}

@@ -163,6 +163,59 @@ def load_model(spec=DEFAULT_MODEL):
 # ---------------------------------------------------------------------------------------
 # prediction
 
+def model_parameters(model):
+    """The model's fitted parameters as JSON values: ``[{"name", "key", "theta"}, ...]``
+    (None for no model); two models with equal parameters predict the same correction."""
+    if model is None:
+        return None
+    return [{"name": e.name, "key": e.key, "theta": float(e.theta)} for e in model.effects]
+
+
+def with_parameters(model, theta):
+    """The model with some of its effects' parameters replaced, e.g. refitted in one fold of
+    a cross-validation.
+
+    Parameters
+    ----------
+    model : GapModel
+    theta : dict
+        Effect name -> new parameter, inside the effect's prior.
+
+    Returns
+    -------
+    GapModel
+        ``content`` updated (``theta``, ``theta_se`` set to NaN: not the fit of the file),
+        ``model_id`` the digest of the new content, ``source`` the old one plus the change.
+
+    Raises
+    ------
+    ValueError
+        For an effect the model does not have or a parameter outside its prior.
+    """
+    from skcornea.gap.effects import get_effect
+
+    names = [e.name for e in model.effects]
+    unknown = sorted(set(theta) - set(names))
+    if unknown:
+        raise ValueError(f"theta: effects {unknown} are not in the gap model ({names})")
+    content = json.loads(json.dumps(model.content))
+    effects = []
+    for e, c in zip(model.effects, content["effects"]):
+        if e.name in theta:
+            v = float(theta[e.name])
+            lo, hi = get_effect(e.name).prior
+            if not (np.isfinite(v) and lo <= v <= hi):
+                raise ValueError(f"theta[{e.name!r}] = {v!r}: allowed the prior [{lo}, {hi}]")
+            e = ModelEffect(e.name, e.key, e.kind, v, float("nan"))
+            c["theta"], c["theta_se"] = v, None
+        effects.append(e)
+    text = json.dumps(content, sort_keys=True)
+    change = ", ".join(f"{k} = {float(v):.6g}" for k, v in sorted(theta.items()))
+    return GapModel(effects=tuple(effects),
+                    model_id=hashlib.sha256(text.encode("utf-8")).hexdigest()[:16],
+                    source=f"{model.source} with {change}", content=content)
+
+
 def eye_signature_keys(model):
     """Signature keys the model needs for one eye."""
     return [e.key for e in model.effects]

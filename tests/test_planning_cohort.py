@@ -1,0 +1,210 @@
+"""Planning over many eyes (skcornea.planning_cohort) and gap models with replaced parameters.
+
+Every test replaces the simulator by a closed-form response, (1 + f) (e rho M + c M^2) with f
+the gap model's efficacy, so that the planning solve has a root by hand.
+"""
+
+import csv
+import json
+import math
+
+import numpy as np
+import pytest
+
+from skcornea.cohort import resolve_options
+from skcornea.gap.data import patient_of
+from skcornea.gap.model import load_model, model_parameters, predict_from_signatures, with_parameters
+from skcornea.planning import ForwardResult, PlanningError, _vector, keratometric_ratio
+from skcornea.planning_cohort import (lopo_comparison, lopo_table, plan_eyes, plan_lopo,
+                                      plans_table)
+
+QUICK = resolve_options(quick=True)
+E, C = 0.8, 0.01
+
+
+class _Fake:
+    """A stand-in for :func:`skcornea.planning.forward` that counts its calls."""
+
+    def __init__(self, fail_for=()):
+        self.calls = 0
+        self.fail_for = set(fail_for)
+
+    def __call__(self, eye, options=None, gap_model="default", work_dir=None):
+        self.calls += 1
+        if eye.eye_id in self.fail_for:
+            raise PlanningError(f"{eye.eye_id}: the simulation failed (manufactured)")
+        gm = load_model(gap_model)
+        f = sum(e.theta for e in gm.effects) if gm is not None else 0.0
+        x = _vector(eye.plan.refraction)
+        sim = E * keratometric_ratio() * x + np.array([C * x[0] ** 2, 0.0, 0.0])
+        km = eye.topography.keratometry.km_d
+        summary = {"rsb": {"stress_increase_percent": 10.0, "strain_increase_percent": 9.0},
+                   "steps": [{"removed_volume_mm3": 1.0}], "mesh": {}, "options": {}}
+        return ForwardResult(entered=eye.plan.refraction, cad_um=eye.plan.cad_um,
+                             km_pre_d=km, km_post_sim_d=km + sim[0],
+                             km_post_pred_d=km + (1 + f) * sim[0], change_d=(1 + f) * sim,
+                             change_sim_d=sim, cylinder_post_pred_d=0.0,
+                             flat_axis_post_pred_deg=0.0, summary=summary, seconds=0.0)
+
+
+def _root(m_corr, f):
+    """The entered M with (1 + f)(E rho M + C M^2) = rho m_corr (the myopic root)."""
+    rho = keratometric_ratio()
+    a, b, c = (1 + f) * C, (1 + f) * E * rho, -rho * m_corr
+    return (-b + math.sqrt(b * b - 4 * a * c)) / (2 * a)
+
+
+@pytest.fixture
+def fake(monkeypatch):
+    import skcornea.planning as planning
+
+    f = _Fake()
+    monkeypatch.setattr(planning, "forward", f)
+    return f
+
+
+def _synthetic_run(path, f_true=0.2, outlier=None):
+    """eyes.csv of 12 eyes (6 patients) whose measured change is (1 + f_true) times the
+    simulated one, patient ``outlier`` (1 + 2 f_true)."""
+    cols = ("eye", "procedure", "status", "sphere_D", "cylinder_D", "axis_deg", "se_D",
+            "km_pre_sim_D", "km_post_sim_D", "km_pre_meas_D", "km_post_meas_D")
+    rows = []
+    for k in range(12):
+        eye = f"R{k + 1:02d}"
+        sph, cyl = -1.0 - 0.5 * k, -0.5
+        se = sph + 0.5 * cyl
+        d_sim = 0.7 * 0.895 * se * (1.0 + 0.02 * k)
+        g = 2 * f_true if patient_of(eye) == outlier else f_true
+        rows.append((eye, "PRK", "complete", sph, cyl, 90.0, se, 43.0, 43.0 + d_sim, 43.0,
+                     43.0 + (1.0 + g) * d_sim))
+    path.mkdir(parents=True, exist_ok=True)
+    with open(path / "eyes.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(cols)
+        w.writerows(rows)
+    return path
+
+
+# --------------------------------------------------------------------------- gap models
+def test_with_parameters_replaces_theta_and_the_id():
+    base = load_model("default")
+    name = base.effects[0].name
+    m = with_parameters(base, {name: 0.1})
+    assert m.effects[0].theta == 0.1 and base.effects[0].theta != 0.1
+    assert m.model_id != base.model_id and m.content["effects"][0]["theta"] == 0.1
+    assert model_parameters(m) == [{"name": name, "key": base.effects[0].key, "theta": 0.1}]
+    assert model_parameters(None) is None
+    # the prediction is theta times the signature (the model's equation, by hand)
+    sig = {base.effects[0].key: {"km_D": -3.0, "j0_D": 0.2, "j45_D": -0.1}}
+    p = predict_from_signatures(m, sig)
+    assert p["correction_km_D"] == pytest.approx(-0.3)
+    assert p["correction_j_D"] == pytest.approx([0.02, -0.01])
+    # the same parameters give the same id
+    assert with_parameters(base, {name: 0.1}).model_id == m.model_id
+    with pytest.raises(ValueError, match="allowed the prior"):
+        with_parameters(base, {name: 5.0})
+    with pytest.raises(ValueError, match="not in the gap model"):
+        with_parameters(base, {"posterior_periphery": 0.0})
+
+
+# --------------------------------------------------------------------------- batch planning
+def test_plan_eyes_solves_records_and_resumes(tmp_path, fake):
+    out = tmp_path / "plans"
+    r = plan_eyes(["R13", "R01"], out, options=QUICK)
+    assert r["n"] == 2 and r["converged"] == 2 and r["within_tolerance"] == 2
+    assert r["max_abs_residual_D"] <= 0.05 and r["reused"] == []
+    f = load_model("default").effects[0].theta
+    for row in r["eyes"]:
+        rec = json.loads((out / f"{row['eye']}.json").read_text())
+        m_corr = rec["plan"]["correction"]["se_D"]
+        got = rec["plan"]["adjusted"]["entered"]["se_D"]
+        # the secant solve reaches the closed-form root to the tolerance's image in M
+        assert got == pytest.approx(_root(m_corr, f), abs=0.05 / ((1 + f) * E * 0.895))
+        assert rec["request"]["gap_model"][0]["theta"] == f
+    with open(out / "plans.csv", newline="") as fh:
+        assert [x["eye"] for x in csv.DictReader(fh)] == ["R13", "R01"]
+    assert "2 of 2 converged" in plans_table(r)
+    calls = fake.calls
+    again = plan_eyes(["R13", "R01"], out, options=QUICK)
+    assert fake.calls == calls and again["reused"] == ["R13", "R01"]
+    # another gap model is another request: solved again
+    other = plan_eyes(["R13"], out, options=QUICK, gap_model="none")
+    assert fake.calls > calls and other["reused"] == []
+    assert json.loads((out / "R13.json").read_text())["request"]["gap_model"] is None
+    with pytest.raises(ValueError, match="empty"):
+        plan_eyes([], out)
+
+
+def test_plan_eyes_records_a_failure_and_goes_on(tmp_path, monkeypatch):
+    import skcornea.planning as planning
+
+    monkeypatch.setattr(planning, "forward", _Fake(fail_for={"R01"}))
+    r = plan_eyes(["R01", "R13"], tmp_path, options=QUICK)
+    assert (r["converged"], r["failed"]) == (1, 1)
+    rec = json.loads((tmp_path / "R01.json").read_text())
+    assert rec["status"] == "failed" and "manufactured" in rec["error"]
+    assert "failed" in plans_table(r)
+
+
+# --------------------------------------------------------------------------- LOPO
+def test_plan_lopo_uses_each_folds_model(tmp_path, fake):
+    run = _synthetic_run(tmp_path / "run", f_true=0.1, outlier="P01")
+    r = plan_lopo(run, tmp_path / "plans", options=QUICK)
+    by = {e["eye"]: e for e in r["eyes"]}
+    assert r["planning"]["converged"] == 12
+    for eye, e in by.items():
+        rec = json.loads((tmp_path / "plans" / f"{eye}.json").read_text())
+        # the plan was made with this eye's fold refit, not the shipped parameter
+        assert rec["request"]["gap_model"][0]["theta"] == pytest.approx(e["f_lopo"], abs=0)
+        m_corr = rec["plan"]["correction"]["se_D"]
+        a = rec["plan"]["adjusted"]["entered"]["se_D"] / m_corr
+        assert e["scale_planner_nonlinear"] == pytest.approx(a, rel=1e-12)
+        assert a * m_corr == pytest.approx(_root(m_corr, e["f_lopo"]),
+                                           abs=0.05 / ((1 + e["f_lopo"]) * E * 0.895))
+        assert e["error_planned_nonlinear_D"] == pytest.approx(
+            a * e["change_meas_D"] - e["change_intended_D"], abs=1e-12)
+    # patient P01 is left out of its own folds (the other eyes are exactly 1.1 x)
+    assert by["R01"]["f_lopo"] == pytest.approx(0.1, abs=1e-12)
+    assert by["R05"]["f_lopo"] > 0.1
+    assert by["R01"]["same_options_as_run"] is None  # the synthetic run has no eye folders
+    s = r["procedures"]["All"]
+    assert s["planned_nonlinear"]["n"] == 12 and s["missing_plans"] == 0
+    assert "planned, solved" in lopo_table(r)
+    calls = fake.calls
+    plan_lopo(run, tmp_path / "plans", options=QUICK)
+    assert fake.calls == calls  # resumed: every plan kept
+
+
+def test_lopo_comparison_refuses_plans_of_another_fold(tmp_path, fake):
+    run = _synthetic_run(tmp_path / "run", f_true=0.1)
+    # plans with the shipped parameter, not the folds' refit (0.1)
+    plan_eyes([f"R{k:02d}" for k in range(1, 13)], tmp_path / "plans", options=QUICK)
+    with pytest.raises(ValueError, match="plan it again"):
+        lopo_comparison(run, plans_dir=tmp_path / "plans")
+
+
+def test_lopo_comparison_counts_a_missing_plan(tmp_path, monkeypatch):
+    import skcornea.planning as planning
+
+    monkeypatch.setattr(planning, "forward", _Fake(fail_for={"R03"}))
+    run = _synthetic_run(tmp_path / "run", f_true=0.1)
+    r = plan_lopo(run, tmp_path / "plans", options=QUICK)
+    e = next(x for x in r["eyes"] if x["eye"] == "R03")
+    assert e["scale_planner_nonlinear"] is None and "manufactured" in e["plan_missing"]
+    assert r["procedures"]["All"]["missing_plans"] == 1
+    assert r["procedures"]["All"]["planned_nonlinear"]["n"] == 11
+
+
+def test_cli_plan_eyes(tmp_path, fake):
+    from skcornea.cli import main
+
+    out = tmp_path / "r.json"
+    assert main(["-q", "plan", "--eyes", "R13,R01", "--out", str(tmp_path / "p"), "--quick",
+                 "--json", str(out)]) == 0
+    assert json.loads(out.read_text())["converged"] == 2
+    with pytest.raises(SystemExit, match="not cohort eyes"):
+        main(["-q", "plan", "--eyes", "R13,X99", "--out", str(tmp_path / "p")])
+    with pytest.raises(SystemExit, match="give --out"):
+        main(["-q", "plan", "--eyes", "visible"])
+    with pytest.raises(SystemExit, match="goes with --lopo"):
+        main(["-q", "plan", "--nonlinear", str(tmp_path / "n")])
