@@ -535,7 +535,8 @@ def _tonometry_train(args):
     out = args.out or ESTIMATOR_FILE
     est = train_material_estimator(args.set, out, EstimatorOptions(seed=args.seed),
                                    progress=None if args.quiet else
-                                   (lambda m: print(m, file=sys.stderr, flush=True)))
+                                   (lambda m: print(m, file=sys.stderr, flush=True)),
+                                   pairs=args.pairs)
     _emit({"estimator": str(out), **est.info}, args.json)
     return 0
 
@@ -543,8 +544,9 @@ def _tonometry_train(args):
 def _bench_material(args):
     from skcornea.tonometry.material import benchmark_material
 
-    benchmark_material(estimator=args.estimator, train_set=args.train_set,
-                       test_set=args.test_set, retrain=args.retrain)
+    for estimator in (args.estimator or [None]):
+        benchmark_material(estimator=estimator, train_set=args.train_set,
+                           test_set=args.test_set, retrain=args.retrain, pairs=args.pairs)
     return 0
 
 
@@ -633,6 +635,9 @@ def _add_tonometry_parser(sub):
                     " training set)")
     tr.add_argument("--out", help="estimator file to write (default: the shipped one)")
     tr.add_argument("--seed", type=int, default=0, help="seed (default 0, the shipped one)")
+    tr.add_argument("--pairs", nargs=2, action="append", metavar=("COARSE", "FINE"),
+                    help="paired sets (the same design on the training mesh and a finer one;"
+                    " repeatable): correct the ROM to the finer mesh (multi-fidelity)")
     tr.add_argument("--json", help="also write the JSON result to this file")
     tr.set_defaults(func=_tonometry_train)
 
@@ -707,10 +712,14 @@ def build_parser():
     e.set_defaults(func=_bench_eyes)
     mt = bsub.add_parser("material", help="material estimator: held-out ROM error, MAPE of C10,"
                          " k1, k2 on independent simulations, inference time")
-    mt.add_argument("--estimator", help="estimator file (default: the shipped one)")
+    mt.add_argument("--estimator", action="append",
+                    help="estimator file (default: the shipped one; repeatable: one JSON"
+                    " object per estimator)")
     mt.add_argument("--train-set", help="compact training set (default: the shipped one)")
     mt.add_argument("--test-set", help="compact test set (default: the shipped one)")
     mt.add_argument("--retrain", action="store_true", help="rebuild the estimator first")
+    mt.add_argument("--pairs", nargs=2, action="append", metavar=("COARSE", "FINE"),
+                    help="with --retrain: paired sets of the multi-fidelity correction")
     mt.set_defaults(func=_bench_material)
     ap = bsub.add_parser("airpuff", help="air puff: cost per run and the mesh / time-step"
                          " differences of the observables")

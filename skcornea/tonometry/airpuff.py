@@ -62,7 +62,9 @@ compared (``docs/tonometry.rst``).
 
 from dataclasses import dataclass, field, replace
 from enum import Enum
+import io
 import json
+from pathlib import Path
 import sys
 import time
 
@@ -79,7 +81,7 @@ from skcornea.tonometry.observables import (AirPuffObservables, SurfaceSampler,
 __all__ = ["CORNEA_DENSITY_T_PER_MM3", "FRIEDENWALD_RIGIDITY_PER_UL", "CORVIS_FRAME_RATE_HZ",
            "CORVIS_FRAMES", "LimbusSupport", "AirPuffProfile", "AirPuffOptions", "AirPuffResult",
            "scleral_support_stiffness", "run_airpuff", "simulate_airpuff", "benchmark_wiop",
-           "airpuff_refinement"]
+           "airpuff_refinement", "refinement_orders", "REFINEMENT_QUANTITIES"]
 
 CORNEA_DENSITY_T_PER_MM3 = 1.05e-9
 """Corneal density 1050 kg/m^3 in t/mm^3."""
@@ -594,45 +596,133 @@ def benchmark_wiop(iops_mmhg=(8.0, 12.0, 16.0, 22.0, 30.0), c10_kpa=(30.0, 78.0,
 # cost and refinement check of the observables the material estimator uses
 
 
+REFINEMENT_QUANTITIES = ("deformation_amplitude_mm", "time_max_velocity_ms",
+                         "first_applanation_time_ms", "second_applanation_time_ms")
+"""The scalar observables compared by :func:`airpuff_refinement`."""
+
+
+def _refinement_run(eye, eye_id, h, div, sub, profile, cache_dir, xs):
+    """One air puff of the refinement study, read from ``cache_dir`` when it was run before."""
+    from skcornea.eyemodel import ModelOptions
+    from skcornea.io import atomic_write
+    from skcornea.tonometry.rom import profile_deformation
+
+    path = None
+    key = repr(profile or AirPuffProfile())
+    if cache_dir is not None:
+        path = Path(cache_dir) / f"airpuff_{eye_id}_{h:g}_{div}_{sub}.npz"
+        if path.exists():
+            with np.load(path) as z:
+                if str(z["profile"]) != key or not np.allclose(z["positions_mm"], xs):
+                    raise ValueError(f"{path} was run with another air-puff profile or other"
+                                     " positions; use another --cache folder")
+                return {"element_size_mm": h, "divisions": div, "substeps": sub,
+                        "nodes": int(z["nodes"]), "seconds": float(z["seconds"]),
+                        "seq": z["seq"], "obs": AirPuffObservables(**json.loads(str(z["obs"])))}
+    mo = ModelOptions(element_size_mm=h, centre_element_size_mm=None, divisions=div)
+    t = time.perf_counter()
+    r = simulate_airpuff(eye, mo, profile, AirPuffOptions(substeps=sub))
+    run = {"element_size_mm": h, "divisions": div, "substeps": sub, "nodes": r.info["n_nodes"],
+           "seconds": round(time.perf_counter() - t, 2),
+           "seq": profile_deformation(r.anterior_x_mm, r.anterior_z_mm, xs), "obs": r.observables}
+    if path is not None:
+        buf = io.BytesIO()
+        np.savez(buf, seq=run["seq"], positions_mm=xs, nodes=run["nodes"],
+                 seconds=run["seconds"], profile=key, obs=json.dumps(run["obs"].to_dict()))
+        atomic_write(path, buf.getvalue(), "wb")
+    return run
+
+
+def refinement_orders(levels, runs):
+    r"""Observed orders of three successive mesh levels refined in one direction only.
+
+    Parameters
+    ----------
+    levels : sequence of 3 (h, divisions)
+        In-plane element size [mm] and stromal layers, coarse to fine, with either h or the
+        layers constant (the size that changes is h, or the layer thickness ~ 1 / divisions).
+    runs : sequence of 3 dict
+        ``seq`` (the deformation sequence) and ``obs``
+        (:class:`~skcornea.tonometry.observables.AirPuffObservables`) per level.
+
+    Returns
+    -------
+    dict or None
+        None where both h and the layers change.  Otherwise ``refined`` ("in-plane" or
+        "through-thickness"), the observed order of the sequence, from the ratio of the norms
+        of its successive differences :math:`\|s_1 - s_2\| / \|s_2 - s_3\|`
+        (:func:`skcornea.refinement.observed_order` with values
+        :math:`(\|s_1 - s_2\| + \|s_2 - s_3\|, \|s_2 - s_3\|, 0)`: the norms stand for
+        signed differences, assuming the difference keeps its direction), the relative
+        distance of each level's sequence to the Richardson extrapolation
+        :math:`s_\infty = s_3 + (s_3 - s_2) h_3^p / (h_2^p - h_3^p)`
+        (:func:`skcornea.refinement.richardson`, componentwise), and the observed order and
+        extrapolation of each scalar of :data:`REFINEMENT_QUANTITIES` (nan / None where its
+        convergence is not monotone).
+    """
+    from skcornea.refinement import observed_order, richardson
+
+    (h1, n1), (h2, n2), (h3, n3) = levels
+    if n1 == n2 == n3 and h1 > h2 > h3:
+        sizes, refined = (h1, h2, h3), "in-plane"
+    elif h1 == h2 == h3 and n1 < n2 < n3:
+        sizes, refined = (1.0 / n1, 1.0 / n2, 1.0 / n3), "through-thickness"
+    else:
+        return None
+    s1, s2, s3 = (np.asarray(r["seq"], dtype=float) for r in runs)
+    d12, d23 = float(np.linalg.norm(s1 - s2)), float(np.linalg.norm(s2 - s3))
+    p = observed_order(sizes, (d12 + d23, d23, 0.0))
+    out = {"levels": [f"{h:g}:{n}" for h, n in levels], "refined": refined,
+           "sequence_order": None if np.isnan(p) else round(p, 3)}
+    if not np.isnan(p):
+        s_inf = s3 + (s3 - s2) * sizes[2] ** p / (sizes[1] ** p - sizes[2] ** p)
+        out["sequence_relative_error_to_extrapolation"] = [
+            round(float(np.linalg.norm(s - s_inf) / np.linalg.norm(s_inf)), 5)
+            for s in (s1, s2, s3)]
+    for name in REFINEMENT_QUANTITIES:
+        vals = [getattr(r["obs"], name) for r in runs]
+        if any(v is None for v in vals):
+            continue
+        q = observed_order(sizes, vals)
+        out[name] = {"order": None if np.isnan(q) else round(q, 3),
+                     "extrapolated": None if np.isnan(q)
+                     else round(richardson(sizes, vals, q), 4)}
+    return out
+
+
 def airpuff_refinement(eye_id="R13", levels="1.5:1,1.5:2,1.0:2", substeps=(1, 2),
-                       positions_mm=None, profile=None, estimate=True, stream=None):
+                       positions_mm=None, profile=None, estimate=True, stream=None,
+                       cache_dir=None):
     """Cost of one air puff per mesh, and the differences of the estimator's observables.
 
     Runs the cohort eye (its own material and IOP) on uniform meshes ``levels`` (coarse to
     fine, "h:divisions"), and on the coarsest with each number of Newmark ``substeps`` per
-    frame.  Compares with the finest mesh (and with the most substeps): the relative L2
-    difference of the anterior deformation sequence at the estimator's positions (this bounds
-    the change of its POD coefficients, the modes being orthonormal), and the changes of the
-    deformation amplitude, the time of maximum velocity and the applanation times.  With
-    ``estimate``, the shipped material estimator (trained on the coarsest level) is applied to
-    every run's sequence, with the eye's IOP: the change of its estimates between meshes is the
-    parameter error the training mesh causes.  Prints one JSON object and returns it.
+    frame.  Compares each level with the next and with the finest (and the coarsest mesh's
+    time steps with the most substeps): the relative L2 difference of the anterior
+    deformation sequence at the estimator's positions (this bounds the change of its POD
+    coefficients, the modes being orthonormal), and the changes of the deformation amplitude,
+    the time of maximum velocity and the applanation times.  Where three successive levels
+    refine in one direction only (in-plane size or stromal layers), their observed orders and
+    Richardson extrapolations (:func:`refinement_orders`).  With ``estimate``, the shipped
+    material estimator is applied to every run's sequence, with the eye's IOP: the change of
+    its estimates between meshes is the parameter error a mesh causes.  With ``cache_dir``,
+    each run is stored there (``airpuff_<eye>_<h>_<layers>_<substeps>.npz``) and read back
+    by later calls, so that several series sharing levels are run once and a killed study
+    resumes.  Prints one JSON object and returns it.
     """
     import warnings
 
     from skcornea.cohort_data import load_eye
-    from skcornea.eyemodel import ModelOptions
+    from skcornea.refinement import parse_levels
     from skcornea.tonometry.estimator import DEFAULT_POSITIONS_MM
-    from skcornea.tonometry.rom import profile_deformation
 
     xs = DEFAULT_POSITIONS_MM if positions_mm is None else np.asarray(positions_mm, dtype=float)
     eye = load_eye(eye_id)
-    parsed = []
-    for item in levels.split(","):
-        h, div = item.split(":")
-        parsed.append((float(h), int(div)))
+    parsed = [(lv.element_size_mm, int(lv.divisions)) for lv in parse_levels(levels)]
     runs = [(h, div, 1) for h, div in parsed]
     runs += [(parsed[0][0], parsed[0][1], int(s)) for s in substeps if int(s) != 1]
-    results = []
-    for h, div, sub in runs:
-        mo = ModelOptions(element_size_mm=h, centre_element_size_mm=None, divisions=div)
-        t = time.perf_counter()
-        r = simulate_airpuff(eye, mo, profile, AirPuffOptions(substeps=sub))
-        wall = time.perf_counter() - t
-        results.append({"element_size_mm": h, "divisions": div, "substeps": sub,
-                        "nodes": r.info["n_nodes"], "seconds": round(wall, 2),
-                        "seq": profile_deformation(r.anterior_x_mm, r.anterior_z_mm, xs),
-                        "obs": r.observables})
+    results = [_refinement_run(eye, eye_id, h, div, sub, profile, cache_dir, xs)
+               for h, div, sub in runs]
 
     def diff(a, b):
         da, db = a["obs"], b["obs"]
@@ -642,15 +732,16 @@ def airpuff_refinement(eye_id="R13", levels="1.5:1,1.5:2,1.0:2", substeps=(1, 2)
             return None if va is None or vb is None else round(va - vb, 4)
 
         return {"sequence_relative_l2": round(float(np.linalg.norm(a["seq"] - b["seq"])
-                                                    / np.linalg.norm(b["seq"])), 5),
-                "deformation_amplitude_mm": d("deformation_amplitude_mm"),
-                "time_max_velocity_ms": d("time_max_velocity_ms"),
-                "first_applanation_time_ms": d("first_applanation_time_ms"),
-                "second_applanation_time_ms": d("second_applanation_time_ms")}
+                                                    / np.linalg.norm(b["seq"])), 5)} | {
+            name: d(name) for name in REFINEMENT_QUANTITIES}
 
-    finest = results[len(parsed) - 1]
+    def tag(r):
+        return f"{r['element_size_mm']:g}:{r['divisions']}"
+
+    n_mesh = len(parsed)
+    finest = results[n_mesh - 1]
     out = {"eye": eye_id, "runs": [], "mesh_differences_to_finest": [],
-           "time_step_differences": []}
+           "successive_differences": [], "observed_orders": [], "time_step_differences": []}
     estimator = None
     if estimate:
         from skcornea.tonometry.estimator import (estimate_from_deformation, geometry_of,
@@ -673,12 +764,17 @@ def airpuff_refinement(eye_id="R13", levels="1.5:1,1.5:2,1.0:2", substeps=(1, 2)
             row["estimate"] = {k: round(e[k], 2) for k in ("c10_kpa", "k1_kpa", "k2")}
             row["estimate_extrapolating"] = e["extrapolating"]
         out["runs"].append(row)
-    for r in results[:len(parsed) - 1]:
-        out["mesh_differences_to_finest"].append(
-            {"mesh": f"{r['element_size_mm']}:{r['divisions']}"} | diff(r, finest))
-    if len(results) > len(parsed):
+    for r in results[:n_mesh - 1]:
+        out["mesh_differences_to_finest"].append({"mesh": tag(r)} | diff(r, finest))
+    for a, b in zip(results[:n_mesh - 1], results[1:n_mesh]):
+        out["successive_differences"].append({"meshes": f"{tag(a)} - {tag(b)}"} | diff(a, b))
+    for i in range(n_mesh - 2):
+        orders = refinement_orders(parsed[i:i + 3], results[i:i + 3])
+        if orders is not None:
+            out["observed_orders"].append(orders)
+    if len(results) > n_mesh:
         most = results[-1]
-        for r in [results[0]] + results[len(parsed):-1]:
+        for r in [results[0]] + results[n_mesh:-1]:
             out["time_step_differences"].append(
                 {"substeps": f"{r['substeps']} vs {most['substeps']}"} | diff(r, most))
     print(json.dumps(out, indent=2), file=stream or sys.stdout)

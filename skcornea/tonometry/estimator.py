@@ -89,6 +89,13 @@ class EstimatorOptions:
     learning_rate : float
     seed : int
         Seeds the ROM samples and the networks.
+    discrepancy_degrees, discrepancy_ridges : tuple
+        Candidates of the multi-fidelity correction (only with paired fine runs,
+        :func:`skcornea.tonometry.multifidelity.select_discrepancy`: leave-one-out over the
+        pairs).
+    pairs_in_basis : bool
+        With paired fine runs, take the POD of the coarse training sequences and the fine pair
+        sequences together (else of the coarse ones only).
     """
 
     pod_energy: float = 0.99999
@@ -105,6 +112,9 @@ class EstimatorOptions:
     batch_size: int = 256
     learning_rate: float = 3e-3
     seed: int = 0
+    discrepancy_degrees: tuple = (0, 1)
+    discrepancy_ridges: tuple = (1e-4, 1e-2, 1e-1)
+    pairs_in_basis: bool = True
 
 
 def material_to_unit(material, ranges):
@@ -148,6 +158,9 @@ class MaterialEstimator:
         show: what the inputs cannot tell apart).
     info : dict
         How it was built (options, sizes, errors, timings).
+    rom_weights : ndarray, optional
+        Weights of the ROM that generated the training set (:attr:`rom`), the multi-fidelity
+        correction included; None in files written before they were stored.
     """
 
     positions_mm: np.ndarray
@@ -162,6 +175,7 @@ class MaterialEstimator:
     network: MLPEnsemble
     residual_std_unit: np.ndarray = field(default_factory=lambda: np.zeros(3))
     info: dict = field(default_factory=dict)
+    rom_weights: np.ndarray = None
 
     def inputs(self, coefficients, iop_geometry):
         """Network inputs from z (m, 1 + rank) and (IOP, Km, CCT, Rp/Ra) (m, 4)."""
@@ -189,6 +203,19 @@ class MaterialEstimator:
         std = np.sqrt(est.var(axis=0) + (slope * self.residual_std_unit) ** 2)
         return mean, std, est
 
+    @property
+    def rom(self):
+        """The :class:`~skcornea.tonometry.rom.SequenceROM` that generated the training set
+        (None where :attr:`rom_weights` was not stored)."""
+        from skcornea.tonometry.rom import SequenceROM
+
+        if self.rom_weights is None:
+            return None
+        return SequenceROM(basis=self.basis, positions_mm=self.positions_mm,
+                           n_frames=len(self.times_ms), ranges=self.ranges,
+                           degree=int(self.info["rom_degree"]),
+                           ridge=float(self.info["rom_ridge"]), weights=self.rom_weights)
+
     def save(self, path):
         arrays = {"positions_mm": self.positions_mm, "times_ms": self.times_ms,
                   "pod_mean": self.basis.mean.astype(np.float32),
@@ -199,6 +226,8 @@ class MaterialEstimator:
                   "coef_max": self.coef_max, "max_projection_error": self.max_projection_error,
                   "residual_std_unit": self.residual_std_unit,
                   "ranges": json.dumps(asdict(self.ranges)), "info": json.dumps(self.info)}
+        if self.rom_weights is not None:
+            arrays["rom_weights"] = self.rom_weights
         arrays.update(self.network.to_arrays())
         np.savez_compressed(path, **arrays)
         return path
@@ -220,11 +249,12 @@ def load_estimator(path=None):
         coef_mean=a["coef_mean"], coef_std=a["coef_std"], coef_min=a["coef_min"],
         coef_max=a["coef_max"], max_projection_error=float(a["max_projection_error"]),
         ranges=ranges, network=MLPEnsemble.from_arrays(a),
-        residual_std_unit=a["residual_std_unit"], info=json.loads(str(a["info"])))
+        residual_std_unit=a["residual_std_unit"], info=json.loads(str(a["info"])),
+        rom_weights=a.get("rom_weights"))
 
 
 def build_estimator(parameters, snapshots, positions_mm, times_ms, options=None, ranges=None,
-                    progress=None):
+                    progress=None, pairs=None):
     """ROM, ROM-generated training set and network ensemble from a simulation set.
 
     Parameters
@@ -236,11 +266,19 @@ def build_estimator(parameters, snapshots, positions_mm, times_ms, options=None,
     ranges : SamplingRanges, optional
     progress : callable, optional
         ``progress(message)``.
+    pairs : tuple, optional
+        (parameters (k, 7), coarse snapshots (k, n), fine snapshots (k, n)): the same samples
+        simulated on the training set's mesh and on a finer one.  Then the ROM is corrected to
+        the fine mesh (:mod:`~skcornea.tonometry.multifidelity`) before it generates the
+        network's training set, whose noise is the coarse ROM's and the correction's
+        cross-validated errors added in quadrature; the z range and standardisation are those
+        of the corrected training sequences and the fine pairs.
 
     Returns
     -------
     MaterialEstimator
-        ``info`` holds the ROM's cross-validated errors, sizes and timings.
+        ``info`` holds the ROM's cross-validated errors, sizes and timings (and
+        ``multi_fidelity``: the correction's cross-validation).
     """
     from skcornea.tonometry.network import train_ensemble
 
@@ -251,7 +289,12 @@ def build_estimator(parameters, snapshots, positions_mm, times_ms, options=None,
     P = np.asarray(parameters, dtype=float)
     S = np.asarray(snapshots, dtype=float)
     n_frames = len(times_ms)
-    basis = pod_basis(S / np.linalg.norm(S, axis=1)[:, None], opts.pod_energy, opts.max_rank)
+    shapes = S / np.linalg.norm(S, axis=1)[:, None]
+    if pairs is not None:
+        P_pair, Sc_pair, Sf_pair = (np.atleast_2d(np.asarray(a, dtype=float)) for a in pairs)
+        if opts.pairs_in_basis:
+            shapes = np.vstack([shapes, Sf_pair / np.linalg.norm(Sf_pair, axis=1)[:, None]])
+    basis = pod_basis(shapes, opts.pod_energy, opts.max_rank)
     table, best = [], None
     for degree in opts.rom_degrees:
         for ridge in opts.rom_ridges:
@@ -270,6 +313,39 @@ def build_estimator(parameters, snapshots, positions_mm, times_ms, options=None,
         f" median {np.median(cv_err):.4f}, max {cv_err.max():.4f}")
     C = rom.encode(S)
     proj_err = rom.relative_error(P, S)[1]
+    mf_info = None
+    if pairs is not None:
+        from skcornea.tonometry.multifidelity import corrected_rom, select_discrepancy
+
+        disc, mf_table, mf_res, uncorrected = select_discrepancy(
+            basis, P_pair, Sc_pair, Sf_pair, ranges, opts.discrepancy_degrees,
+            opts.discrepancy_ridges)
+        coarse_rom = rom
+        rom = corrected_rom(rom, disc)
+        noise = np.sqrt(noise ** 2 + mf_res.std(axis=0) ** 2)
+        # the corrected ROM on the fine pairs, each pair's discrepancy fitted without it
+        z_loo = (coarse_rom.representation(P_pair) + mf_res + encode(basis, Sf_pair)
+                 - encode(basis, Sc_pair))
+        rom_fine_err = (np.linalg.norm(decode(basis, z_loo) - Sf_pair, axis=1)
+                        / np.linalg.norm(Sf_pair, axis=1))
+        C = np.vstack([C + disc(P), rom.encode(Sf_pair)])
+        proj_err = np.concatenate([proj_err, rom.relative_error(P_pair, Sf_pair)[1]])
+        chosen = next(r for r in mf_table if r["degree"] == disc.degree
+                      and r["ridge"] == disc.ridge)
+        mf_info = {"n_pairs": int(len(P_pair)), "discrepancy_degree": disc.degree,
+                   "discrepancy_ridge": disc.ridge, "cv_table": mf_table,
+                   "pairs_uncorrected_relative_error_mean": float(uncorrected.mean()),
+                   "pairs_loo_corrected_relative_error_mean":
+                       chosen["loo_relative_error_mean"],
+                   "coarse_rom_on_fine_pairs_relative_error_median": float(np.median(
+                       coarse_rom.relative_error(P_pair, Sf_pair)[0])),
+                   "corrected_rom_on_fine_pairs_loo_relative_error_median":
+                       float(np.median(rom_fine_err)),
+                   "discrepancy_loo_std": mf_res.std(axis=0).tolist()}
+        say(f"multi-fidelity: {len(P_pair)} pairs, discrepancy degree {disc.degree}, ridge"
+            f" {disc.ridge:g} (leave-one-out); coarse vs fine sequences"
+            f" {uncorrected.mean():.4f} -> corrected {chosen['loo_relative_error_mean']:.4f}"
+            " (mean relative error)")
 
     def rom_samples(n, seed):
         p = latin_hypercube(n, ranges, seed)
@@ -312,7 +388,9 @@ def build_estimator(parameters, snapshots, positions_mm, times_ms, options=None,
     from dataclasses import replace
 
     info["residual_std_unit"] = residual.tolist()
-    return replace(est, network=net, residual_std_unit=residual, info=info)
+    info["multi_fidelity"] = mf_info
+    return replace(est, network=net, residual_std_unit=residual, info=info,
+                   rom_weights=rom.weights)
 
 
 def geometry_of(topography):

@@ -19,13 +19,14 @@ import warnings
 
 import numpy as np
 
-from skcornea.tonometry.estimator import (build_estimator, estimate_from_deformation,
-                                          load_estimator)
+from skcornea.tonometry.estimator import (ESTIMATOR_FILE, MaterialEstimator, build_estimator,
+                                          estimate_from_deformation, load_estimator)
 from skcornea.tonometry.rom import fit_rom
 from skcornea.tonometry.simset import MATERIAL_NAMES, PARAMETER_NAMES, load_compact_set
 from skcornea.tonometry.wiop import ExtrapolationWarning
 
-__all__ = ["TRAIN_SET_FILE", "TEST_SET_FILE", "MESH_CHECK_FILES", "train_material_estimator",
+__all__ = ["TRAIN_SET_FILE", "TEST_SET_FILE", "MESH_CHECK_FILES", "load_pairs",
+           "train_material_estimator",
            "benchmark_material", "estimate_material", "mape"]
 
 _DATA = Path(__file__).parent / "data"
@@ -47,7 +48,46 @@ def mape(estimate, truth):
     return 100.0 * np.mean(np.abs(e - t) / np.abs(t), axis=0)
 
 
-def train_material_estimator(train_set=None, out=None, options=None, progress=None):
+def load_pairs(pairs):
+    """Paired coarse/fine sets as (parameters, coarse snapshots, fine snapshots).
+
+    Parameters
+    ----------
+    pairs : sequence of (coarse, fine)
+        Compact set files or set folders; each pair holds the same design (seed, n) simulated
+        on two meshes, and every pair's coarse mesh must be the same, as every fine one.
+
+    Returns
+    -------
+    tuple of ndarray
+        The finished samples present in both sets of a pair, all pairs stacked; and the two
+        meshes' options (dict, dict).
+    """
+    P, Sc, Sf, meshes = [], [], [], set()
+    for coarse_path, fine_path in pairs:
+        c, f = load_compact_set(coarse_path), load_compact_set(fine_path)
+        if (c.meta["seed"], c.meta["n"]) != (f.meta["seed"], f.meta["n"]):
+            raise ValueError(f"pair {coarse_path}, {fine_path}: designs differ (seed, n ="
+                             f" {c.meta['seed']}, {c.meta['n']} vs {f.meta['seed']},"
+                             f" {f.meta['n']})")
+        meshes.add((json.dumps(c.meta["options"], sort_keys=True),
+                    json.dumps(f.meta["options"], sort_keys=True)))
+        both = np.intersect1d(c.indices, f.indices)
+        ic = np.searchsorted(c.indices, both)
+        jf = np.searchsorted(f.indices, both)
+        P.append(c.parameters[ic])
+        Sc.append(c.snapshots[ic])
+        Sf.append(f.snapshots[jf])
+    if len(meshes) != 1:
+        raise ValueError(f"pairs: the coarse and fine meshes differ between pairs ({meshes})")
+    coarse_mesh, fine_mesh = (json.loads(m) for m in meshes.pop())
+    if coarse_mesh == fine_mesh:
+        raise ValueError(f"pairs: coarse and fine sets have the same mesh ({coarse_mesh})")
+    return (np.vstack(P), np.vstack(Sc), np.vstack(Sf)), (coarse_mesh, fine_mesh)
+
+
+def train_material_estimator(train_set=None, out=None, options=None, progress=None,
+                             pairs=None):
     """Build the estimator from a simulation set and save it.
 
     Parameters
@@ -59,14 +99,30 @@ def train_material_estimator(train_set=None, out=None, options=None, progress=No
     options : EstimatorOptions, optional
     progress : callable, optional
         ``progress(message)``.
+    pairs : sequence of (coarse, fine), optional
+        Paired sets (:func:`load_pairs`) whose coarse mesh is the training set's: the ROM is
+        corrected to the fine mesh (multi-fidelity, :mod:`~skcornea.tonometry.multifidelity`).
 
     Returns
     -------
     MaterialEstimator
     """
     s = load_compact_set(train_set or TRAIN_SET_FILE)
+    pair_arrays = None
+    if pairs:
+        pair_arrays, (coarse_mesh, fine_mesh) = load_pairs(pairs)
+        if coarse_mesh != s.meta["options"]:
+            raise ValueError(f"pairs: their coarse mesh {coarse_mesh} is not the training"
+                             f" set's {s.meta['options']}")
     est = build_estimator(s.parameters, s.snapshots, s.positions_mm, s.times_ms, options,
-                          progress=progress)
+                          progress=progress, pairs=pair_arrays)
+    if pairs:
+        from dataclasses import replace
+
+        info = dict(est.info)
+        info["multi_fidelity"] = dict(info["multi_fidelity"], fine_mesh=fine_mesh,
+                                      pair_sets=[[str(c), str(f)] for c, f in pairs])
+        est = replace(est, info=info)
     if out:
         Path(out).parent.mkdir(parents=True, exist_ok=True)
         est.save(out)
@@ -74,7 +130,7 @@ def train_material_estimator(train_set=None, out=None, options=None, progress=No
 
 
 def benchmark_material(estimator=None, train_set=None, test_set=None, retrain=False,
-                       stream=None, repeats=200):
+                       stream=None, repeats=200, pairs=None):
     """Held-out ROM error and parameter MAPE on independent simulations; prints JSON.
 
     Besides the MAPE of the estimates, it prints that of a guess without information (the
@@ -90,10 +146,12 @@ def benchmark_material(estimator=None, train_set=None, test_set=None, retrain=Fa
     train_set, test_set : str or Path, optional
         Default: the shipped sets.
     retrain : bool
-        Rebuild the estimator from ``train_set`` first (and time it).
+        Rebuild the estimator from ``train_set`` (and ``pairs``) first (and time it).
     stream : file-like, optional
     repeats : int
         Repetitions of the per-eye inference timing.
+    pairs : sequence of (coarse, fine), optional
+        With ``retrain``: the paired sets of :func:`train_material_estimator`.
 
     Returns
     -------
@@ -102,16 +160,18 @@ def benchmark_material(estimator=None, train_set=None, test_set=None, retrain=Fa
     train = load_compact_set(train_set or TRAIN_SET_FILE)
     test = load_compact_set(test_set or TEST_SET_FILE)
     if retrain:
-        est = train_material_estimator(train_set, options=None)
+        est = train_material_estimator(train_set, options=None, pairs=pairs)
     elif estimator is None or isinstance(estimator, (str, Path)):
         est = load_estimator(estimator)
     else:
         est = estimator
     if not np.allclose(test.positions_mm, est.positions_mm):
         raise ValueError("the test set's positions differ from the estimator's")
-    rom = fit_rom(train.parameters, train.snapshots, train.positions_mm, len(train.times_ms),
-                  est.ranges, degree=est.info["rom_degree"], ridge=est.info["rom_ridge"],
-                  basis=est.basis)
+    rom = est.rom
+    if rom is None:  # an estimator file without its ROM: refit it on the training set
+        rom = fit_rom(train.parameters, train.snapshots, train.positions_mm,
+                      len(train.times_ms), est.ranges, degree=est.info["rom_degree"],
+                      ridge=est.info["rom_ridge"], basis=est.basis)
     rom_err, proj_err = rom.relative_error(test.parameters, test.snapshots)
     idx_mat = [PARAMETER_NAMES.index(n) for n in MATERIAL_NAMES]
     truth = test.parameters[:, idx_mat]
@@ -148,9 +208,15 @@ def benchmark_material(estimator=None, train_set=None, test_set=None, retrain=Fa
         t_inf = (time.perf_counter() - t0) / int(repeats)
     inside = np.abs(estimates - truth) <= 2 * stds
     targets = {"c10_kpa": 8.0, "k1_kpa": 30.0, "k2": 25.0}
-    out = {"n_train_simulations": int(len(train.parameters)),
+    mf = est.info.get("multi_fidelity")
+    out = {"estimator": ("multi-fidelity" if mf else "single-fidelity")
+           + ("" if isinstance(estimator, MaterialEstimator) or retrain
+              else f" ({estimator or ESTIMATOR_FILE})"),
+           "n_train_simulations": int(est.info.get("n_simulations", len(train.parameters))),
+           "n_fine_pairs": mf["n_pairs"] if mf else 0,
            "n_test_simulations": int(len(test.parameters)),
            "train_mesh": train.meta["options"], "test_mesh": test.meta["options"],
+           "fine_mesh": mf.get("fine_mesh") if mf else None,
            "test_seed": test.meta["seed"],
            "train_seed": train.meta["seed"],
            "rom": {"pod_rank": int(rom.basis.rank),

@@ -50,8 +50,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 __all__ = ["PODBasis", "sequence_vector", "profile_deformation", "pod_basis",
-           "polynomial_features", "SequenceROM", "encode", "decode", "fit_rom",
-           "cross_validate_rom"]
+           "polynomial_features", "log_unit_inputs", "ridge_regression", "SequenceROM", "encode",
+           "decode", "fit_rom", "cross_validate_rom"]
 
 
 @dataclass(frozen=True)
@@ -204,11 +204,7 @@ class SequenceROM:
 
     def inputs(self, parameters):
         """xi in [0, 1]^7 of parameters (m, 7): logarithms, unit-scaled over the ranges."""
-        p = np.atleast_2d(np.asarray(parameters, dtype=float))
-        if np.any(p <= 0):
-            raise ValueError("the ROM's inputs must be > 0 (it regresses on their logarithms)")
-        lo, hi = self.ranges.bounds
-        return np.log(p / lo) / np.log(hi / lo)
+        return log_unit_inputs(parameters, self.ranges)
 
     def encode(self, snapshots):
         """z = (ln ||s||, POD coefficients of s / ||s||), shape (m, 1 + rank)."""
@@ -234,6 +230,35 @@ class SequenceROM:
         rom = np.linalg.norm(self.sequences(parameters) - S, axis=1) / norm
         proj = np.linalg.norm(self.decode(self.encode(S)) - S, axis=1) / norm
         return rom, proj
+
+
+def log_unit_inputs(parameters, ranges):
+    """xi = ln(p / lo) / ln(hi / lo) of parameters (m, 7) over ``ranges`` (module docstring)."""
+    p = np.atleast_2d(np.asarray(parameters, dtype=float))
+    if np.any(p <= 0):
+        raise ValueError("the ROM's inputs must be > 0 (it regresses on their logarithms)")
+    lo, hi = ranges.bounds
+    return np.log(p / lo) / np.log(hi / lo)
+
+
+def ridge_regression(features, targets, ridge):
+    r"""W = argmin ||Phi W - Z||^2 + ridge m ||W||^2, the constant (first column) unpenalised.
+
+    Parameters
+    ----------
+    features : array_like (m, n_features)
+        :func:`polynomial_features`, constant first.
+    targets : array_like (m, k)
+    ridge : float
+        Penalty per sample (>= 0).
+    """
+    Phi = np.asarray(features, dtype=float)
+    Z = np.asarray(targets, dtype=float)
+    if not (np.isfinite(ridge) and ridge >= 0):
+        raise ValueError(f"ridge = {ridge!r}: must be finite and >= 0")
+    pen = np.full(Phi.shape[1], ridge * Phi.shape[0])
+    pen[0] = 0.0
+    return np.linalg.solve(Phi.T @ Phi + np.diag(pen), Phi.T @ Z)
 
 
 def encode(basis, snapshots):
@@ -293,19 +318,13 @@ def fit_rom(parameters, snapshots, positions_mm, n_frames, ranges=None, energy=0
         raise ValueError(f"{P.shape[0]} parameter rows but {S.shape[0]} snapshots")
     if not (1 <= int(degree) <= 4):
         raise ValueError(f"degree = {degree!r}: allowed 1..4")
-    if not (np.isfinite(ridge) and ridge >= 0):
-        raise ValueError(f"ridge = {ridge!r}: must be finite and >= 0")
     if basis is None:
         basis = pod_basis(S / np.linalg.norm(S, axis=1)[:, None], energy=energy,
                           max_rank=max_rank)
     rom = SequenceROM(basis=basis, positions_mm=np.asarray(positions_mm, dtype=float),
                       n_frames=int(n_frames), ranges=ranges or SamplingRanges(),
                       degree=int(degree), ridge=float(ridge), weights=np.zeros(0))
-    Phi = polynomial_features(rom.inputs(P), degree)
-    Z = rom.encode(S)
-    pen = np.full(Phi.shape[1], ridge * P.shape[0])
-    pen[0] = 0.0
-    W = np.linalg.solve(Phi.T @ Phi + np.diag(pen), Phi.T @ Z)
+    W = ridge_regression(polynomial_features(rom.inputs(P), degree), rom.encode(S), ridge)
     return replace(rom, weights=W)
 
 

@@ -346,6 +346,8 @@ class CompactSet:
     times_ms : ndarray (n_frames,)
     observables : list of dict
     meta : dict
+    indices : ndarray (m,) of int
+        The samples' indices in the design.
     """
 
     parameters: np.ndarray
@@ -354,6 +356,7 @@ class CompactSet:
     times_ms: np.ndarray
     observables: list
     meta: dict
+    indices: np.ndarray = None
 
     @property
     def snapshots(self):
@@ -375,4 +378,6 @@ def load_compact_set(path):
         return CompactSet(parameters=z["parameters"], deformation_mm=z["deformation_mm"],
                           positions_mm=z["positions_mm"], times_ms=z["times_ms"],
                           observables=json.loads(str(z["observables"])),
-                          meta=json.loads(str(z["meta"])))
+                          meta=json.loads(str(z["meta"])),
+                          indices=z["indices"] if "indices" in z.files
+                          else np.arange(len(z["parameters"])))
