@@ -176,8 +176,9 @@ def _plan(args):
         raise SystemExit("--nonlinear DIR goes with --lopo RUN_DIR")
     if args.lopo:
         if args.nonlinear:
-            result = planning_cohort.plan_lopo(args.lopo, args.nonlinear, options=options,
-                                               planning=opts, progress=log)
+            result = planning_cohort.plan_lopo(
+                args.lopo, args.nonlinear, options=options, planning=opts, progress=log,
+                eyes=None if args.eyes is None else _plan_eye_ids(args.eyes))
         else:
             result = planning_cohort.lopo_comparison(args.lopo)
         if log:
@@ -784,7 +785,8 @@ def build_parser():
     pl.add_argument("--nonlinear", metavar="DIR",
                     help="with --lopo: also solve the plan of every visible eye of the run with"
                     " its fold's gap model (on the mesh of --quick/--element-size, which"
-                    " should be the run's) into DIR (resumable) and compare those")
+                    " should be the run's) into DIR (resumable; --eyes: only these, in this"
+                    " order) and compare those")
     pl.add_argument("--json", help="also write the JSON result to this file")
     pl.set_defaults(func=_plan)
     _add_cohort_parser(sub)

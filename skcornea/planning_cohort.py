@@ -443,7 +443,7 @@ def lopo_table(result):
 
 
 def plan_lopo(run_dir, out_dir, options=None, planning=None, effect="treatment_efficacy",
-              base_model="default", progress=None):
+              base_model="default", eyes=None, progress=None):
     """The planning solve of every visible eye of a cohort run with its fold's gap model,
     then :func:`lopo_comparison` with those plans (resumable through :func:`plan_eyes`).
 
@@ -461,6 +461,9 @@ def plan_lopo(run_dir, out_dir, options=None, planning=None, effect="treatment_e
         The efficacy effect refitted per fold; ``base_model`` must contain it.
     base_model : str, path or GapModel
         The gap model whose ``effect`` parameter is replaced per fold (default the shipped).
+    eyes : sequence of str, optional
+        The visible eyes to plan now, in this order (default all, in the run's order): a
+        long comparison can be done in pieces; an eye without a plan counts as missing.
 
     Returns
     -------
@@ -474,7 +477,12 @@ def plan_lopo(run_dir, out_dir, options=None, planning=None, effect="treatment_e
     if base is None or effect not in [e.name for e in base.effects]:
         raise ValueError(f"base_model = {base_model!r}: has no effect {effect!r} to refit")
     fits = {f["eye"]: f for f in lopo_fits(run_dir, effect)}
-    summary = plan_eyes(list(fits), out_dir, options=options, planning=planning,
+    eyes = list(fits) if eyes is None else list(eyes)
+    unknown = [e for e in eyes if e not in fits]
+    if unknown:
+        raise ValueError(f"eyes: {unknown} are not visible eyes of {run_dir} (complete, with a "
+                         "measured post-op Km)")
+    summary = plan_eyes(eyes, out_dir, options=options, planning=planning,
                         gap_model_of=lambda eye: with_parameters(base, {
                             effect: fits[eye]["f_lopo"]}),
                         progress=progress)

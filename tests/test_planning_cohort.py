@@ -208,3 +208,12 @@ def test_cli_plan_eyes(tmp_path, fake):
         main(["-q", "plan", "--eyes", "visible"])
     with pytest.raises(SystemExit, match="goes with --lopo"):
         main(["-q", "plan", "--nonlinear", str(tmp_path / "n")])
+
+
+def test_plan_lopo_in_pieces(tmp_path, fake):
+    run = _synthetic_run(tmp_path / "run", f_true=0.1)
+    r = plan_lopo(run, tmp_path / "plans", options=QUICK, eyes=["R04", "R02"])
+    assert r["planning"]["reused"] == [] and r["planning"]["n"] == 2
+    assert r["procedures"]["All"]["missing_plans"] == 10
+    with pytest.raises(ValueError, match="not visible eyes"):
+        plan_lopo(run, tmp_path / "plans", options=QUICK, eyes=["R13"])
