@@ -105,7 +105,7 @@ from skcornea.units import KERATOMETRIC_INDEX, power_d_to_radius_mm
 __all__ = ["PlanningError", "UnsafeTreatmentError", "SafetyLimits", "PlanningOptions",
            "UncertaintySDs", "DEFAULT_FLAP", "DEFAULT_CAP", "DEFAULT_TRANSITION_ZONE_MM",
            "keratometric_ratio", "correction_refraction", "intended_change", "design_depth_um",
-           "treatment_eye", "safety", "ForwardResult", "forward", "SecantResult",
+           "treatment_eye", "safety", "ForwardResult", "forward", "forward_from_run", "SecantResult",
            "secant_solve", "plan_treatment", "virtual_trial", "trial_table", "km_uncertainty"]
 
 
@@ -481,6 +481,59 @@ def forward(eye, options=None, gap_model="default", work_dir=None):
                     f"{eye.eye_id}: the simulation of the entered refraction "
                     f"{_rx_text(eye.plan.refraction)} (CAD {eye.plan.cad_um:.1f} um) failed: "
                     f"{type(exc).__name__}: {exc}") from exc
+    return _forward_result(eye, s, time.perf_counter() - t0)
+
+
+def forward_from_run(eye, eye_dir, options=None, gap_model="default"):
+    """The :class:`ForwardResult` of an eye's nominal treatment already simulated in a cohort
+    run (its folder ``<run>/eyes/<eye>``), with the correction of ``gap_model``.
+
+    The gap correction is the stored one when it is of this model, else it is recomputed from
+    the folder's signatures (:func:`skcornea.gap.model.predict_from_folder`).
+
+    Parameters
+    ----------
+    eye : Eye
+        The cohort eye with its own plan (the run simulated that plan).
+    eye_dir : path
+        The eye's folder, with ``summary.json``.
+    options : ModelOptions, optional
+        Must be the run's (compared with ``summary.json``).
+    gap_model : str, path, GapModel or None
+
+    Raises
+    ------
+    ValueError
+        No ``summary.json``, another eye, options other than the run's or an incomplete run.
+    """
+    import json
+    from pathlib import Path
+
+    from skcornea.eyemodel import ModelOptions
+    from skcornea.gap.model import load_model, predict_from_folder
+
+    path = Path(eye_dir) / "summary.json"
+    if not path.is_file():
+        raise ValueError(f"eye_dir = {str(eye_dir)!r}: no summary.json")
+    s = json.loads(path.read_text(encoding="utf-8"))
+    if s.get("eye") != eye.eye_id:
+        raise ValueError(f"{path}: eye {s.get('eye')!r}, not {eye.eye_id!r}")
+    want = json.loads(json.dumps((options or ModelOptions()).as_dict()))
+    if s.get("options") != want:
+        diff = sorted(k for k in want if (s.get("options") or {}).get(k) != want[k])
+        raise ValueError(f"{path}: simulated with other options ({diff})")
+    if s.get("status") != "complete":
+        raise ValueError(f"{path}: status {s.get('status')!r}")
+    gm = load_model(gap_model)
+    s = dict(s)
+    s["gap"] = {**s.get("gap", {}), "error": None,
+                "prediction": None if gm is None else predict_from_folder(
+                    gm, path.parent, eye, (s.get("gap") or {}).get("prediction"))}
+    return _forward_result(eye, s, 0.0)
+
+
+def _forward_result(eye, s, seconds):
+    """The :class:`ForwardResult` of a simulation's summary ``s`` (with its gap block)."""
     if s["status"] != "complete":
         raise PlanningError(f"{eye.eye_id}: the simulation did not complete: {s['status']}")
     pre = _kvec(s["steps"][0]["keratometry"])
@@ -502,8 +555,7 @@ def forward(eye, options=None, gap_model="default", work_dir=None):
                          km_pre_d=float(pre[0]), km_post_sim_d=float(post[0]),
                          km_post_pred_d=float(post_pred[0]), change_d=post_pred - pre,
                          change_sim_d=post - pre, cylinder_post_pred_d=float(c),
-                         flat_axis_post_pred_deg=float(a), summary=s,
-                         seconds=time.perf_counter() - t0)
+                         flat_axis_post_pred_deg=float(a), summary=s, seconds=seconds)
 
 
 # --------------------------------------------------------------------------- the solver
@@ -616,7 +668,7 @@ def _say(progress, line):
 
 
 def plan_treatment(eye, target=None, options=None, gap_model="default", planning=None,
-                   progress=None):
+                   progress=None, nominal=None):
     """Solve for the refraction entered at the laser whose predicted keratometric change
     equals the intended one (module docstring).
 
@@ -634,6 +686,10 @@ def plan_treatment(eye, target=None, options=None, gap_model="default", planning
     planning : PlanningOptions, optional
     progress : callable, optional
         Called with one line of text per forward run.
+    nominal : ForwardResult, optional
+        The nominal treatment's forward run if already done (:func:`forward_from_run`: a
+        cohort run's eye), used as the first run instead of simulating it; its entered
+        refraction must be the correction.
 
     Returns
     -------
@@ -663,10 +719,18 @@ def plan_treatment(eye, target=None, options=None, gap_model="default", planning
     x_nominal = _vector(correction)
     runs = []
 
+    if nominal is not None and not np.allclose(_vector(nominal.entered), x_nominal,
+                                               rtol=0.0, atol=1e-9):
+        raise ValueError(f"nominal: entered {_rx_text(nominal.entered)}, but the correction "
+                         f"of {eye.eye_id} is {_rx_text(correction)}")
+
     def response(x):
         full = x if solve_j else np.concatenate([x, x_nominal[1:]])
         trial = treatment_eye(eye, _refraction(full), options, calibration)
-        res = forward(trial, options, gm if gm is not None else "none")
+        if nominal is not None and not runs:
+            res = nominal
+        else:
+            res = forward(trial, options, gm if gm is not None else "none")
         runs.append(res)
         _say(progress, f"[{eye.eye_id}] run {len(runs)}: entered {_rx_text(trial.plan.refraction)},"
                        f" CAD {trial.plan.cad_um:.1f} um -> dKm {res.change_d[0]:+.3f} D"
@@ -714,6 +778,7 @@ def plan_treatment(eye, target=None, options=None, gap_model="default", planning
                      "adjustment_se_D": float(final.entered.spherical_equivalent_d
                                               - correction.spherical_equivalent_d)},
         "forward_runs": sol.evaluations,
+        "nominal_from_run": nominal is not None,
         "history": [r.to_dict() for r in runs],
         "safety": flags,
         "mesh": runs[0].summary["mesh"],

@@ -53,8 +53,10 @@ import numpy as np
 
 from skcornea.ablation import CORNEAL_REFRACTIVE_INDEX
 from skcornea.eye import Refraction
+from skcornea.cohort_data import load_eye
 from skcornea.planning import (PlanningError, PlanningOptions, UnsafeTreatmentError,
-                               intended_change, keratometric_ratio, plan_treatment)
+                               forward_from_run, intended_change, keratometric_ratio,
+                               plan_treatment)
 
 __all__ = ["PLAN_COLUMNS", "plan_eyes", "plans_table", "lopo_fits", "lopo_comparison",
            "lopo_table", "plan_lopo"]
@@ -112,7 +114,7 @@ def _row(record):
 
 
 def plan_eyes(eyes, out_dir, options=None, gap_model="default", planning=None, target=None,
-              gap_model_of=None, progress=None):
+              gap_model_of=None, nominal_run=None, progress=None):
     """Plan every eye of ``eyes`` into ``out_dir`` (resumable; module docstring).
 
     Parameters
@@ -130,6 +132,11 @@ def plan_eyes(eyes, out_dir, options=None, gap_model="default", planning=None, t
         Intended post-op refraction of every eye (default plano).
     gap_model_of : callable, optional
         ``eye_id -> gap model`` (overrides ``gap_model``), e.g. a fold's refitted model.
+    nominal_run : path, optional
+        A cohort run on the same ``options`` whose eyes' nominal treatments are the first
+        forward runs (:func:`skcornea.planning.forward_from_run`), so they are not simulated
+        again; an eye the run does not have (or has on other options) is simulated.  Only for
+        a plano target (the run simulated the eyes' own plans).
     progress : callable, optional
         Called with one line per forward run and one per eye.
 
@@ -171,12 +178,20 @@ def plan_eyes(eyes, out_dir, options=None, gap_model="default", planning=None, t
                 continue
         t0 = time.perf_counter()
         record = {"format": "skcornea-plan", "eye": eye_id, "request": request}
+        nominal = None
+        if nominal_run is not None and target is None:
+            try:
+                nominal = forward_from_run(load_eye(eye_id), Path(nominal_run) / "eyes" / eye_id,
+                                           options, gm)
+                record["nominal_from"] = str(Path(nominal_run) / "eyes" / eye_id)
+            except ValueError as exc:
+                say(f"[{k}/{len(eyes)}] {eye_id}: the nominal run is simulated ({exc})")
         try:
             with warnings.catch_warnings():
                 # the PTA flag is recorded in the plan's safety block
                 warnings.simplefilter("ignore", UserWarning)
                 record["plan"] = plan_treatment(eye_id, target, options, gm, planning,
-                                                progress)
+                                                progress, nominal=nominal)
             record["status"] = "converged"
         except UnsafeTreatmentError as exc:
             record.update(status="unsafe", error=str(exc))
@@ -447,6 +462,9 @@ def plan_lopo(run_dir, out_dir, options=None, planning=None, effect="treatment_e
     """The planning solve of every visible eye of a cohort run with its fold's gap model,
     then :func:`lopo_comparison` with those plans (resumable through :func:`plan_eyes`).
 
+    Each eye's first forward run (its nominal treatment) is the run's own simulation when
+    the run has the eye on ``options`` (``nominal_run`` of :func:`plan_eyes`).
+
     Parameters
     ----------
     run_dir : path
@@ -482,7 +500,7 @@ def plan_lopo(run_dir, out_dir, options=None, planning=None, effect="treatment_e
     if unknown:
         raise ValueError(f"eyes: {unknown} are not visible eyes of {run_dir} (complete, with a "
                          "measured post-op Km)")
-    summary = plan_eyes(eyes, out_dir, options=options, planning=planning,
+    summary = plan_eyes(eyes, out_dir, options=options, planning=planning, nominal_run=run_dir,
                         gap_model_of=lambda eye: with_parameters(base, {
                             effect: fits[eye]["f_lopo"]}),
                         progress=progress)

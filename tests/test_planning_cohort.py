@@ -217,3 +217,41 @@ def test_plan_lopo_in_pieces(tmp_path, fake):
     assert r["procedures"]["All"]["missing_plans"] == 10
     with pytest.raises(ValueError, match="not visible eyes"):
         plan_lopo(run, tmp_path / "plans", options=QUICK, eyes=["R13"])
+
+
+def test_nominal_run_from_a_cohort_run_is_the_simulation(tmp_path):
+    """The first forward run taken from a run's eye folder equals simulating it (R13, quick
+    mesh, three PRK simulations of ~4 s), with the gap correction of another model."""
+    import dataclasses
+
+    from skcornea.cohort_data import load_eye
+    from skcornea.planning import forward, forward_from_run, plan_treatment
+    from skcornea.simulate import simulate_eye
+
+    eye = load_eye("R13")
+    eye_dir = tmp_path / "run" / "eyes" / "R13"
+    simulate_eye(eye, out_dir=str(eye_dir), options=QUICK, pictures=False)
+    base = load_model("default")
+    other = with_parameters(base, {base.effects[0].name: 0.1})
+    got = forward_from_run(eye, eye_dir, QUICK, other)
+    want = forward(eye, QUICK, other)
+    # two solves of the same problem agree to the Newton tolerance, not bit for bit
+    assert got.km_post_sim_d == pytest.approx(want.km_post_sim_d, abs=1e-6)
+    assert got.change_d == pytest.approx(want.change_d, abs=1e-6)
+    # the stored correction was of the shipped model; this one is 0.1 x the simulated change
+    assert got.change_d[0] == pytest.approx(1.1 * got.change_sim_d[0], rel=1e-6)
+    with pytest.raises(ValueError, match="other options"):
+        forward_from_run(eye, eye_dir, dataclasses.replace(QUICK, divisions=3))
+    with pytest.raises(ValueError, match="not 'R01'"):
+        forward_from_run(load_eye("R01"), eye_dir, QUICK)
+    # a plan started from the run's nominal simulation solves the same treatment
+    r = plan_eyes(["R13"], tmp_path / "plans", options=QUICK, gap_model=other,
+                  nominal_run=tmp_path / "run")
+    rec = json.loads((tmp_path / "plans" / "R13.json").read_text())
+    assert r["converged"] == 1 and rec["plan"]["nominal_from_run"] and "nominal_from" in rec
+    direct = plan_treatment("R13", options=QUICK, gap_model=other, nominal=want)
+    assert rec["plan"]["adjusted"]["entered"]["se_D"] == pytest.approx(
+        direct["adjusted"]["entered"]["se_D"], abs=1e-6)
+    with pytest.raises(ValueError, match="correction of R13"):
+        plan_treatment("R13", options=QUICK, nominal=dataclasses.replace(
+            want, entered=load_eye("R01").plan.refraction))
