@@ -12,7 +12,7 @@ or into ``--json FILE``::
     skcornea simulate [--eye R13] [--out DIR] [--element-size H]
     skcornea plan [--eye R13] [--target S[,C,AXIS]] [--quick] [--cylinder] [--trial]
                   [--uncertainty] [--gap-model FILE|default|none] [--json FILE]
-    skcornea plan --eyes R21,R22,...|visible --out DIR [--quick] [--allow-unsafe]
+    skcornea plan --eyes R21,R22,...|visible --out DIR [--quick] [--nominal-run RUN_DIR]
     skcornea plan --lopo RUN_DIR [--nonlinear DIR [--quick]] [--json FILE]
     skcornea cohort run [--eyes R01,R02,...] --out DIR [--quick] [--executor process|dask]
                         [--gap-model FILE|default|none]
@@ -198,7 +198,8 @@ def _plan(args):
             raise SystemExit("--eyes: --trial and --uncertainty are for one --eye")
         result = planning_cohort.plan_eyes(_plan_eye_ids(args.eyes), args.out, options=options,
                                            gap_model=args.gap_model, planning=opts,
-                                           target=target, progress=log)
+                                           target=target, nominal_run=args.nominal_run,
+                                           progress=log)
         if log:
             log(planning_cohort.plans_table(result))
         _emit(result, args.json)
@@ -758,6 +759,9 @@ def build_parser():
                     " and plans.csv (resumable): comma-separated ids, 'visible' (measured"
                     " post-op) or 'all'; exit status 1 unless every eye converged")
     pl.add_argument("--out", help="folder of the per-eye plans of --eyes")
+    pl.add_argument("--nominal-run", metavar="RUN_DIR",
+                    help="with --eyes: a cohort run on the same mesh whose simulations of the"
+                    " eyes' own plans are the first forward runs (not simulated again)")
     pl.add_argument("--target", help="intended post-op refraction S or S,C,AXIS (minus"
                     " cylinder; default plano); write --target=-0.5,-0.25,90 when it starts"
                     " with a minus sign and has commas")
