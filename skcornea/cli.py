@@ -538,9 +538,20 @@ def _tonometry_train(args):
     est = train_material_estimator(args.set, out, EstimatorOptions(seed=args.seed),
                                    progress=None if args.quiet else
                                    (lambda m: print(m, file=sys.stderr, flush=True)),
-                                   pairs=args.pairs)
+                                   pairs=_tonometry_pairs(args))
     _emit({"estimator": str(out), **est.info}, args.json)
     return 0
+
+
+def _tonometry_pairs(args):
+    """The paired sets of ``--pairs``, none with ``--single-fidelity``, else the shipped ones."""
+    from skcornea.tonometry.material import PAIR_SET_FILES
+
+    if args.single_fidelity and args.pairs:
+        raise SystemExit("--single-fidelity: give no --pairs")
+    if args.single_fidelity:
+        return None
+    return args.pairs or PAIR_SET_FILES
 
 
 def _bench_material(args):
@@ -548,7 +559,8 @@ def _bench_material(args):
 
     for estimator in (args.estimator or [None]):
         benchmark_material(estimator=estimator, train_set=args.train_set,
-                           test_set=args.test_set, retrain=args.retrain, pairs=args.pairs)
+                           test_set=args.test_set, retrain=args.retrain,
+                           pairs=_tonometry_pairs(args))
     return 0
 
 
@@ -639,7 +651,11 @@ def _add_tonometry_parser(sub):
     tr.add_argument("--seed", type=int, default=0, help="seed (default 0, the shipped one)")
     tr.add_argument("--pairs", nargs=2, action="append", metavar=("COARSE", "FINE"),
                     help="paired sets (the same design on the training mesh and a finer one;"
-                    " repeatable): correct the ROM to the finer mesh (multi-fidelity)")
+                    " repeatable): correct the ROM to the finer mesh (multi-fidelity;"
+                    " default: the shipped pairs on the 1.0 mm / 2-layer mesh)")
+    tr.add_argument("--single-fidelity", action="store_true",
+                    help="no pairs: the ROM of the training mesh alone (the estimator before"
+                    " the multi-fidelity correction)")
     tr.add_argument("--json", help="also write the JSON result to this file")
     tr.set_defaults(func=_tonometry_train)
 
@@ -718,10 +734,14 @@ def build_parser():
                     help="estimator file (default: the shipped one; repeatable: one JSON"
                     " object per estimator)")
     mt.add_argument("--train-set", help="compact training set (default: the shipped one)")
-    mt.add_argument("--test-set", help="compact test set (default: the shipped one)")
+    mt.add_argument("--test-set", help="compact test set (default: the shipped fine-level one,"
+                    " 1.0 mm / 2 layers)")
     mt.add_argument("--retrain", action="store_true", help="rebuild the estimator first")
     mt.add_argument("--pairs", nargs=2, action="append", metavar=("COARSE", "FINE"),
-                    help="with --retrain: paired sets of the multi-fidelity correction")
+                    help="with --retrain: paired sets of the multi-fidelity correction"
+                    " (default: the shipped ones)")
+    mt.add_argument("--single-fidelity", action="store_true",
+                    help="with --retrain: no pairs (the coarse-mesh ROM alone)")
     mt.set_defaults(func=_bench_material)
     ap = bsub.add_parser("airpuff", help="air puff: cost per run and the mesh / time-step"
                          " differences of the observables")

@@ -379,10 +379,11 @@ def test_benchmark_on_the_shipped_sets():
     estimator beats the uninformed guess on C10 and k2 (the figures are `bench material`'s)."""
     import io
 
-    from skcornea.tonometry.material import TEST_SET_FILE, benchmark_material
+    from skcornea.tonometry.material import FINE_TEST_SET_FILE, benchmark_material
 
     out = benchmark_material(stream=io.StringIO(), repeats=3)
-    test = simset.load_compact_set(TEST_SET_FILE)
+    test = simset.load_compact_set(FINE_TEST_SET_FILE)
+    assert out["test_mesh"] == {"element_size_mm": 1.0, "divisions": 2, "substeps": 1}
     c10, k1, k2 = test.parameters[:, 0], test.parameters[:, 1], test.parameters[:, 2]
     base = out["mape_percent_range_centre_baseline"]
     assert base["c10_kpa"] == pytest.approx(100 * np.mean(np.abs(math.sqrt(1200) - c10) / c10),
@@ -396,29 +397,36 @@ def test_benchmark_on_the_shipped_sets():
     assert 0 < out["rom"]["held_out_relative_error_median"] < 0.1
 
 
-def test_shape_check_flags_sequences_of_another_mesh():
-    """The same 12 eyes on the training mesh and on the 1.0 mm / 2-layer mesh: the estimator's
-    projection-error check flags the finer mesh's sequences (unlike its own mesh's), so the
-    mesh bias is not silent."""
+def test_shipped_estimator_is_corrected_to_the_fine_mesh():
+    """The shipped estimator is the multi-fidelity one (coarse training set + the shipped pairs
+    on the 1.0 mm / 2-layer mesh): its shape check accepts the fine-level test sequences (the
+    coarse-only estimator flagged every one of them), and its corrected ROM is nearer these
+    sequences than the training mesh's test sequences."""
     import io
 
-    from skcornea.tonometry.material import MESH_CHECK_FILES, benchmark_material
+    from skcornea.tonometry.material import (FINE_TEST_SET_FILE, PAIR_SET_FILES, TEST_SET_FILE,
+                                             benchmark_material, load_pairs)
 
-    coarse, fine = (benchmark_material(test_set=f, stream=io.StringIO(), repeats=1)
-                    for f in MESH_CHECK_FILES)
-    assert coarse["test_mesh"]["element_size_mm"] == 1.5
-    assert fine["test_mesh"] == {"element_size_mm": 1.0, "divisions": 2, "substeps": 1}
-    assert coarse["extrapolation_flags_on_test_set"].get("sequence_shape", 0) <= 2
-    assert fine["extrapolation_flags_on_test_set"].get("sequence_shape", 0) >= 9
+    est = load_estimator()
+    mf = est.info["multi_fidelity"]
+    (P, _, _), (coarse, fine) = load_pairs(PAIR_SET_FILES)
+    assert mf["n_pairs"] == len(P) and mf["fine_mesh"] == fine
+    assert fine == {"element_size_mm": 1.0, "divisions": 2, "substeps": 1} != coarse
+    out_f = benchmark_material(test_set=FINE_TEST_SET_FILE, stream=io.StringIO(), repeats=1)
+    out_c = benchmark_material(test_set=TEST_SET_FILE, stream=io.StringIO(), repeats=1)
+    assert out_f["extrapolation_flags_on_test_set"].get("sequence_shape", 0) <= 2
+    # the corrected ROM is nearer the fine sequences than the coarse ones
+    assert (out_f["rom"]["held_out_relative_error_median"]
+            < out_c["rom"]["held_out_relative_error_median"])
 
 
 @pytest.mark.slow
 def test_shipped_estimator_is_reproducible(tmp_path):
-    """`skcornea tonometry train` on the shipped set, default options and seed, rebuilds the
-    shipped weights (about a minute)."""
-    from skcornea.tonometry.material import train_material_estimator
+    """`skcornea tonometry train` on the shipped set and pairs, default options and seed,
+    rebuilds the shipped weights (about a minute)."""
+    from skcornea.tonometry.material import PAIR_SET_FILES, train_material_estimator
 
-    est = train_material_estimator(out=tmp_path / "e.npz")
+    est = train_material_estimator(out=tmp_path / "e.npz", pairs=PAIR_SET_FILES)
     shipped = load_estimator()
     for m1, m2 in zip(est.network.members, shipped.network.members):
         for (W1, b1), (W2, b2) in zip(m1, m2):

@@ -71,6 +71,14 @@ print(f"IOP {result['iop_mmhg']} mmHg ({result['iop_source']}); extrapolating:"
 # shipped one; ``info`` records how it was built):
 print({k: est.info[k] for k in ("n_simulations", "pod_rank", "rom_degree",
                                 "rom_cv_relative_error_median", "training_seconds")})
+# %%
+# The shipped estimator is multi-fidelity: its ROM, fitted to the coarse-mesh training set, is
+# corrected to the 1.0 mm / 2-layer mesh by paired runs (:mod:`skcornea.tonometry.multifidelity`);
+# the example sequence was simulated on that finer mesh.
+mf = est.info["multi_fidelity"]
+print(f"{mf['n_pairs']} pairs, fine mesh {mf['fine_mesh']}; coarse vs fine sequences"
+      f" {100 * mf['pairs_uncorrected_relative_error_mean']:.1f} % apart, corrected"
+      f" {100 * mf['pairs_loo_corrected_relative_error_mean']:.1f} % (leave-one-out)")
 
 # %%
 # Inputs outside the training ranges

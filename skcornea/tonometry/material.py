@@ -1,12 +1,14 @@
 r"""Workflows of the material estimator: train it, benchmark it, apply it to a Corvis file.
 
 - :func:`train_material_estimator`: ROM + network from a simulation set (default: the shipped
-  compact training set :data:`TRAIN_SET_FILE`), reproducible from the seed of
+  compact training set :data:`TRAIN_SET_FILE`) and, for the multi-fidelity correction, paired
+  coarse/fine sets (:data:`PAIR_SET_FILES`), reproducible from the seed of
   :class:`~skcornea.tonometry.estimator.EstimatorOptions`; ``skcornea tonometry train``.
 - :func:`benchmark_material`: on an independent simulated test set (default
-  :data:`TEST_SET_FILE`, another Latin-hypercube seed, used neither for the ROM nor for the
-  network): the ROM's held-out sequence error, the MAPE of C10, k1, k2 (targets of issue 8:
-  8 %, 30 %, 25 %), the inference time per eye; ``skcornea bench material``.
+  :data:`FINE_TEST_SET_FILE`, another Latin-hypercube seed on the fine mesh, used neither for
+  the ROM nor for the network): the ROM's held-out sequence error, the MAPE of C10, k1, k2
+  (targets of issue 8: 8 %, 30 %, 25 %), the inference time per eye; ``skcornea bench
+  material``.
 - :func:`estimate_material`: a :class:`~skcornea.tonometry.corvis.CorvisSequence` and a
   topography -> the parameters with their ensemble spread; ``skcornea material estimate``.
 """
@@ -25,7 +27,8 @@ from skcornea.tonometry.rom import fit_rom
 from skcornea.tonometry.simset import MATERIAL_NAMES, PARAMETER_NAMES, load_compact_set
 from skcornea.tonometry.wiop import ExtrapolationWarning
 
-__all__ = ["TRAIN_SET_FILE", "TEST_SET_FILE", "MESH_CHECK_FILES", "load_pairs",
+__all__ = ["TRAIN_SET_FILE", "TEST_SET_FILE", "MESH_CHECK_FILES", "PAIR_SET_FILES",
+           "FINE_TEST_SET_FILE", "FINER_TEST_SET_FILE", "load_pairs",
            "train_material_estimator",
            "benchmark_material", "estimate_material", "mape"]
 
@@ -39,7 +42,19 @@ MESH_CHECK_FILES = (_DATA / "airpuff_set_meshcheck_coarse.npz",
                     _DATA / "airpuff_set_meshcheck_fine.npz")
 """The same 12 samples (``--n 12 --seed 3``) on the training mesh and on the 1.0 mm / 2-layer
 mesh (``--element-size 1.0 --divisions 2``): ``skcornea bench material --test-set`` on each
-shows the parameter error the training mesh causes."""
+shows the parameter error the training mesh causes; the first pair of :data:`PAIR_SET_FILES`."""
+PAIR_SET_FILES = (MESH_CHECK_FILES,
+                  (_DATA / "airpuff_set_pairs4_coarse.npz", _DATA / "airpuff_set_pairs4_fine.npz"),
+                  (_DATA / "airpuff_set_pairs6_coarse.npz", _DATA / "airpuff_set_pairs6_fine.npz"))
+"""The paired sets of the shipped multi-fidelity estimator: ``--n 12 --seed 3``, ``--n 16
+--seed 4`` and ``--n 16 --seed 6``, each on the training mesh and on the 1.0 mm / 2-layer
+mesh (44 pairs)."""
+FINE_TEST_SET_FILE = _DATA / "airpuff_set_test_fine.npz"
+"""The independent test set at the fine level (``--n 20 --seed 5 --element-size 1.0
+--divisions 2``; used for nothing else): the default of ``skcornea bench material``."""
+FINER_TEST_SET_FILE = _DATA / "airpuff_set_test_fine07.npz"
+"""The first 8 samples of the same design on the 0.7 mm / 2-layer mesh (``--element-size 0.7
+--divisions 2 --chunk 8``): the bias the 1.0 mm fine level leaves."""
 
 
 def mape(estimate, truth):
@@ -144,7 +159,8 @@ def benchmark_material(estimator=None, train_set=None, test_set=None, retrain=Fa
     estimator : str, Path or MaterialEstimator, optional
         Default: the shipped one.
     train_set, test_set : str or Path, optional
-        Default: the shipped sets.
+        Default: the shipped training set and the shipped fine-level test set
+        (:data:`FINE_TEST_SET_FILE`; :data:`TEST_SET_FILE` is the training mesh's).
     retrain : bool
         Rebuild the estimator from ``train_set`` (and ``pairs``) first (and time it).
     stream : file-like, optional
@@ -158,7 +174,7 @@ def benchmark_material(estimator=None, train_set=None, test_set=None, retrain=Fa
     dict
     """
     train = load_compact_set(train_set or TRAIN_SET_FILE)
-    test = load_compact_set(test_set or TEST_SET_FILE)
+    test = load_compact_set(test_set or FINE_TEST_SET_FILE)
     if retrain:
         est = train_material_estimator(train_set, options=None, pairs=pairs)
     elif estimator is None or isinstance(estimator, (str, Path)):
@@ -224,6 +240,9 @@ def benchmark_material(estimator=None, train_set=None, test_set=None, retrain=Fa
                    "held_out_relative_error_max": round(float(rom_err.max()), 5),
                    "projection_error_median": round(float(np.median(proj_err)), 5)},
            "mape_percent": {n: round(float(v), 2) for n, v in zip(MATERIAL_NAMES, err)},
+           "mape_standard_error_percent": {n: round(float(v), 2) for n, v in zip(
+               MATERIAL_NAMES, 100 * np.std(np.abs(estimates / truth - 1), axis=0, ddof=1)
+               / np.sqrt(len(truth)))},
            "targets_percent": targets,
            "met": {n: bool(v <= targets[n]) for n, v in zip(MATERIAL_NAMES, err)},
            "mape_percent_range_centre_baseline": {n: round(float(v), 2)
