@@ -232,3 +232,41 @@ def test_refinement_orders_of_known_convergence():
     out = refinement_orders([(1.5, 2), (1.0, 2), (0.7, 2)],
                             [run(0.01), run(-0.01), run(0.005)])
     assert out["deformation_amplitude_mm"] == {"order": None, "extrapolated": None}
+
+
+def test_airpuff_refinement_caches_runs_and_reports_orders(tmp_path, monkeypatch):
+    """The refinement study on a stand-in simulator whose sequence error is C h^2: the in-plane
+    series reports order 2, a second call with the same cache simulates nothing, and a series
+    sharing levels runs only its new ones."""
+    import io
+
+    import skcornea.tonometry.airpuff as airpuff
+    from skcornea.tonometry.observables import extract_observables
+
+    calls = []
+
+    class Fake:
+        def __init__(self, h, div):
+            x = np.linspace(-5, 5, 41)
+            d = (1 + 0.02 * h ** 2 + 0.01 / div) * np.sin(np.pi * np.minimum(T_MS, 30) / 30) ** 2
+            self.anterior_x_mm = np.tile(x, (140, 1))
+            self.anterior_z_mm = -x ** 2 / 15.6 - d[:, None] * np.exp(-x ** 2 / 4)
+            self.observables = extract_observables(T_MS, d)
+            self.info = {"n_nodes": int(100 / h ** 2) * div}
+
+    def fake(eye, model_options=None, profile=None, options=None):
+        calls.append((model_options.element_size_mm, model_options.divisions, options.substeps))
+        return Fake(model_options.element_size_mm, model_options.divisions)
+
+    monkeypatch.setattr(airpuff, "simulate_airpuff", fake)
+    kw = dict(eye_id="R13", substeps=(1,), estimate=False, cache_dir=tmp_path,
+              stream=io.StringIO())
+    out = airpuff.airpuff_refinement(levels="1.5:2,1.0:2,0.7:2", **kw)
+    assert calls == [(1.5, 2, 1), (1.0, 2, 1), (0.7, 2, 1)]
+    (orders,) = out["observed_orders"]
+    assert orders["refined"] == "in-plane" and abs(orders["sequence_order"] - 2) < 1e-3
+    assert [d["meshes"] for d in out["successive_differences"]] == ["1.5:2 - 1:2", "1:2 - 0.7:2"]
+    again = airpuff.airpuff_refinement(levels="1.5:2,1.0:2,0.7:2", **kw)
+    assert len(calls) == 3 and again["observed_orders"] == out["observed_orders"]
+    airpuff.airpuff_refinement(levels="1.0:1,1.0:2,1.0:3", **kw)
+    assert calls[3:] == [(1.0, 1, 1), (1.0, 3, 1)]
