@@ -26,9 +26,10 @@ or into ``--json FILE``::
                           [--workers N] [--json FILE]
     skcornea alpins cohort [COHORT_DIR] [--convention correction|appendix|both] [--json FILE]
     skcornea tonometry simulate-set --out DIR --n N [--chunk K] [--seed S]
-    skcornea tonometry train [--set FILE] [--out FILE]
+    skcornea tonometry train [--set FILE] [--out FILE] [--pairs COARSE FINE ... | --single-fidelity]
     skcornea material estimate SEQUENCE [--eye R13 | --km D --cct UM] [--iop P]
-    skcornea bench material | bench airpuff
+    skcornea bench material [--test-set FILE] [--estimator FILE ...]
+    skcornea bench airpuff [--levels H:N,...] [--cache DIR]
 """
 
 import argparse
