@@ -217,7 +217,10 @@ class UncertaintySDs:
     """Standard deviations of the inputs propagated by :func:`km_uncertainty`.
 
     The cohort eyes have no Corvis sequence in the package, so the tonometry estimator's
-    ensemble spread is not available per eye; the defaults are literature values.
+    ensemble spread is not available per eye.  Two sources:
+    :meth:`from_estimator` (the default of :func:`km_uncertainty`): the shipped tonometry
+    estimator's RMS relative errors on its independent fine-level test set; or the
+    constructor's defaults, the paper's.
 
     Attributes
     ----------
@@ -228,13 +231,48 @@ class UncertaintySDs:
         understate it).
     iop_mmhg : float
         SD of the IOP [mmHg], in [0, 10]; default 1.5 (repeatability of Corvis ST IOP,
-        within-subject SD about 1-1.5 mmHg [check: Hong et al., Ophthalmology 2013]).
+        within-subject SD about 1-1.5 mmHg [check: Hong et al., Ophthalmology 2013]).  The
+        estimator takes the IOP as given (its wIOP via Eq. (1) is not reproduced by the
+        air-puff model, docs/tonometry.rst), so this stays a literature value.
+    source : str
+        Where the SDs come from (recorded with the interval).
     """
 
     c10_percent: float = 8.4
     k1_percent: float = 36.0
     k2_percent: float = 28.0
     iop_mmhg: float = 1.5
+    source: str = "the paper's estimator errors (MAE used as SD); IOP: literature"
+
+    @classmethod
+    def from_estimator(cls, benchmark=None, iop_mmhg=1.5):
+        r"""The SDs of C10, k1, k2 from the tonometry estimator's errors on simulations it
+        never saw.
+
+        :math:`\sigma_i = \sqrt{\langle (\hat p_i / p_i - 1)^2 \rangle}` over the test
+        set, the RMS relative error of :func:`skcornea.tonometry.material.benchmark_material`
+        (its ``rms_relative_error_percent``).  These are errors *within the model* (simulated
+        tests): a patient's are not known and are likely larger.
+
+        Parameters
+        ----------
+        benchmark : dict, optional
+            A result of :func:`~skcornea.tonometry.material.benchmark_material` (default: run
+            it on the shipped estimator and its fine-level test set, ~1 s).
+        iop_mmhg : float
+        """
+        if benchmark is None:
+            import io
+
+            from skcornea.tonometry.material import benchmark_material
+
+            benchmark = benchmark_material(stream=io.StringIO(), repeats=1)
+        rms = benchmark["rms_relative_error_percent"]
+        return cls(c10_percent=rms["c10_kpa"], k1_percent=rms["k1_kpa"], k2_percent=rms["k2"],
+                   iop_mmhg=iop_mmhg,
+                   source=(f"RMS relative errors of the {benchmark['estimator']} tonometry "
+                           f"estimator on {benchmark['n_test_simulations']} independent "
+                           "simulated air puffs (skcornea bench material); IOP: literature"))
 
     def __post_init__(self):
         for name in ("c10_percent", "k1_percent", "k2_percent"):
@@ -931,6 +969,7 @@ def km_uncertainty(eye, options=None, gap_model="default", sds=None, base=None,
         The eye and the treatment as planned (e.g. the ``adjusted`` one of
         :func:`plan_treatment` through :func:`treatment_eye`).
     sds : UncertaintySDs, optional
+        Default :meth:`UncertaintySDs.from_estimator`.
     base : ForwardResult, optional
         The unperturbed run, if already done.
 
@@ -941,7 +980,7 @@ def km_uncertainty(eye, options=None, gap_model="default", sds=None, base=None,
     from skcornea.gap.model import load_model
 
     eye = _resolve(eye)
-    sds = sds or UncertaintySDs()
+    sds = sds or UncertaintySDs.from_estimator()
     if base is None:
         base = forward(eye, options, gap_model)
     m = eye.material

@@ -241,10 +241,27 @@ def test_virtual_trial_r13_orders_the_mechanical_impact():
     assert "PRK < LASIK < SMILE: yes" in trial_table(t)
 
 
+def test_uncertainty_sds_from_the_tonometry_estimator():
+    from skcornea.tonometry.material import benchmark_material
+
+    import io
+
+    b = benchmark_material(stream=io.StringIO(), repeats=1)
+    sds = UncertaintySDs.from_estimator(b, iop_mmhg=2.0)
+    for name, field in (("c10_kpa", "c10_percent"), ("k1_kpa", "k1_percent"),
+                        ("k2", "k2_percent")):
+        assert getattr(sds, field) == b["rms_relative_error_percent"][name]
+        # an RMS is never below the mean absolute value (up to the 2-decimal rounding)
+        assert getattr(sds, field) >= b["mape_percent"][name] - 0.01
+    assert sds.iop_mmhg == 2.0 and "independent" in sds.source
+    with pytest.raises(KeyError):
+        UncertaintySDs.from_estimator({"mape_percent": {}})
+
+
 @pytest.mark.slow
 def test_uncertainty_finite_differences_are_nearly_linear():
     eye = load_eye("R13")
-    full = km_uncertainty(eye, QUICK)
+    full = km_uncertainty(eye, QUICK, sds=UncertaintySDs())
     half = km_uncertainty(eye, QUICK, sds=UncertaintySDs(4.2, 18.0, 14.0, 0.75))
     for name in ("c10_kpa", "k1_kpa", "iop_mmhg"):
         a, b = full["contributions_D"][name], half["contributions_D"][name]

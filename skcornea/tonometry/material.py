@@ -240,6 +240,8 @@ def benchmark_material(estimator=None, train_set=None, test_set=None, retrain=Fa
                    "held_out_relative_error_max": round(float(rom_err.max()), 5),
                    "projection_error_median": round(float(np.median(proj_err)), 5)},
            "mape_percent": {n: round(float(v), 2) for n, v in zip(MATERIAL_NAMES, err)},
+           "rms_relative_error_percent": {n: round(float(v), 2) for n, v in zip(
+               MATERIAL_NAMES, 100 * np.sqrt(np.mean((estimates / truth - 1) ** 2, axis=0)))},
            "mape_standard_error_percent": {n: round(float(v), 2) for n, v in zip(
                MATERIAL_NAMES, 100 * np.std(np.abs(estimates / truth - 1), axis=0, ddof=1)
                / np.sqrt(len(truth)))},
