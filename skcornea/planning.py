@@ -1,4 +1,4 @@
-r"""Biomechanics-aware treatment planning (issue 10): a first vertical slice.
+r"""Biomechanics-aware treatment planning (issue 10).
 
 A laser computes the ablation from the refraction alone; the cornea's mechanical response
 then changes the outcome.  :func:`plan_treatment` uses the simulator
@@ -30,8 +30,9 @@ so the intended change of the keratometric power vector is
 paper).  This is the change the nominal design is built for; it is a convention, not a
 clinical truth: the clinic's SimK change after a full refractive correction is commonly
 smaller than the manifest change (Tang & Huang 2006 report ~19 %, FORMULAS.md), and whether
-this definition is the right target is exactly what the leave-one-patient-out comparison with
-the clinic (not done here) has to show.
+this definition is the right target is what the leave-one-patient-out comparison with the
+clinic (:mod:`skcornea.planning_cohort`) has to show: the clinic's nominal treatments reached it
+on average (``docs/planning.rst``).
 
 What is adjusted
 ----------------

@@ -177,7 +177,8 @@ def plan_eyes(eyes, out_dir, options=None, gap_model="default", planning=None, t
                 say(f"[{k}/{len(eyes)}] {eye_id}: {old['status']} (kept from {path})")
                 continue
         t0 = time.perf_counter()
-        record = {"format": "skcornea-plan", "eye": eye_id, "request": request}
+        record = {"format": "skcornea-plan", "eye": eye_id,
+                  "procedure": load_eye(eye_id).plan.procedure.value, "request": request}
         nominal = None
         if nominal_run is not None and target is None:
             try:

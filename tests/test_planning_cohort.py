@@ -143,6 +143,7 @@ def test_plan_eyes_records_a_failure_and_goes_on(tmp_path, monkeypatch):
     assert (r["converged"], r["failed"]) == (1, 1)
     rec = json.loads((tmp_path / "R01.json").read_text())
     assert rec["status"] == "failed" and "manufactured" in rec["error"]
+    assert rec["procedure"] == "PRK" and r["eyes"][0]["procedure"] == "PRK"
     assert "failed" in plans_table(r)
 
 
