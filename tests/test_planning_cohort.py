@@ -256,3 +256,24 @@ def test_nominal_run_from_a_cohort_run_is_the_simulation(tmp_path):
     with pytest.raises(ValueError, match="correction of R13"):
         plan_treatment("R13", options=QUICK, nominal=dataclasses.replace(
             want, entered=load_eye("R01").plan.refraction))
+
+
+def test_committed_planning_of_the_visible_eyes():
+    """validation/planning-quick/: the plans reach the intended change and the comparison of
+    docs/planning.rst follows from the committed files (no simulation)."""
+    from pathlib import Path
+
+    v = Path(__file__).resolve().parents[1] / "validation" / "planning-quick"
+    if not (v / "plans" / "plans.csv").is_file():
+        pytest.skip("no validation/planning-quick/ in this checkout")
+    with open(v / "plans" / "plans.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    conv = [r for r in rows if r["status"] == "converged"]
+    assert len(rows) == 40 and len(conv) == 38
+    assert {r["eye"] for r in rows if r["status"] != "converged"} == {"R49", "R68"}
+    assert max(abs(float(r["residual_km_D"])) for r in conv) <= 0.05
+    r = lopo_comparison(v / "run-quick", plans_dir=v / "plans")
+    s = r["procedures"]["All"]
+    assert s["n"] == 38 and s["missing_plans"] == 0
+    assert s["nominal"]["rms_D"] == pytest.approx(0.51, abs=0.005)
+    assert s["planned_nonlinear"]["rms_D"] == pytest.approx(0.92, abs=0.005)
