@@ -272,6 +272,10 @@ def test_committed_planning_of_the_visible_eyes():
     assert len(rows) == 40 and len(conv) == 38
     assert {r["eye"] for r in rows if r["status"] != "converged"} == {"R49", "R68"}
     assert max(abs(float(r["residual_km_D"])) for r in conv) <= 0.05
+    with open(v / "default-mesh" / "plans.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))  # the two that fail on the quick mesh
+    assert {r["eye"]: r["status"] for r in rows} == {"R49": "converged", "R68": "converged"}
+    assert max(abs(float(r["residual_km_D"])) for r in rows) <= 0.05
     r = lopo_comparison(v / "run-quick", plans_dir=v / "plans")
     s = r["procedures"]["All"]
     assert s["n"] == 38 and s["missing_plans"] == 0
