@@ -773,8 +773,9 @@ def build_parser():
                         " simulator with the gap correction; CAD through the plan's profile"
                         " calibration) and reports it with its prediction, RSB and PTA as JSON."
                         " Solver accuracy only: the planner's benefit for patients is unproven"
-                        " and the first-order comparison with the clinic (--lopo) finds none"
-                        " (see docs/planning.rst).")
+                        " and the leave-one-patient-out comparison with the clinic (--lopo)"
+                        " finds that the planned adjustments would not have helped (see"
+                        " docs/planning.rst).")
     pl.add_argument("--eye", default="R13", help="cohort eye id (default R13)")
     pl.add_argument("--eyes", help="instead: plan several eyes into --out DIR, one JSON each"
                     " and plans.csv (resumable): comma-separated ids, 'visible' (measured"
@@ -801,12 +802,14 @@ def build_parser():
     pl.add_argument("--trial", action="store_true",
                     help="also the virtual trial: PRK, LASIK and SMILE on the same eye")
     pl.add_argument("--uncertainty", action="store_true",
-                    help="also a 95 %% interval on the predicted Km (C10, k1, k2, IOP; four"
-                    " extra forward runs)")
+                    help="also a 95 %% interval on the predicted Km (C10, k1, k2 with the SDs"
+                    " of the tonometry estimator's test errors, IOP 1.5 mmHg; four extra"
+                    " forward runs)")
     pl.add_argument("--lopo", metavar="RUN_DIR",
-                    help="instead: the first-order leave-one-patient-out comparison of the"
-                    " planner's adjustment with what the clinic got, from a cohort run's"
-                    " eyes.csv (no simulation; e.g. validation/cohort-default-mesh)")
+                    help="instead: the leave-one-patient-out comparison of the planner's"
+                    " adjustment with what the clinic got, from a cohort run's eyes.csv; to"
+                    " first order without --nonlinear (no simulation; e.g."
+                    " validation/cohort-default-mesh)")
     pl.add_argument("--nonlinear", metavar="DIR",
                     help="with --lopo: also solve the plan of every visible eye of the run with"
                     " its fold's gap model (on the mesh of --quick/--element-size, which"
