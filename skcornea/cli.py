@@ -28,7 +28,7 @@ or into ``--json FILE``::
     skcornea tonometry simulate-set --out DIR --n N [--chunk K] [--seed S]
     skcornea tonometry train [--set FILE] [--out FILE] [--pairs COARSE FINE ... | --single-fidelity]
     skcornea material estimate SEQUENCE [--eye R13 | --km D --cct UM] [--iop P]
-    skcornea bench material [--test-set FILE] [--estimator FILE ...]
+    skcornea bench material [--test-set FILE ...] [--estimator FILE ...]
     skcornea bench airpuff [--levels H:N,...] [--cache DIR]
 """
 
@@ -735,8 +735,9 @@ def build_parser():
                     help="estimator file (default: the shipped one; repeatable: one JSON"
                     " object per estimator)")
     mt.add_argument("--train-set", help="compact training set (default: the shipped one)")
-    mt.add_argument("--test-set", help="compact test set (default: the shipped fine-level one,"
-                    " 1.0 mm / 2 layers)")
+    mt.add_argument("--test-set", action="append",
+                    help="compact test set (repeatable: pooled; default: the shipped"
+                    " fine-level ones, 1.0 mm / 2 layers, 50 simulations)")
     mt.add_argument("--retrain", action="store_true", help="rebuild the estimator first")
     mt.add_argument("--pairs", nargs=2, action="append", metavar=("COARSE", "FINE"),
                     help="with --retrain: paired sets of the multi-fidelity correction"

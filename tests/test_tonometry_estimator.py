@@ -379,10 +379,11 @@ def test_benchmark_on_the_shipped_sets():
     estimator beats the uninformed guess on C10 and k2 (the figures are `bench material`'s)."""
     import io
 
-    from skcornea.tonometry.material import FINE_TEST_SET_FILE, benchmark_material
+    from skcornea.tonometry.material import FINE_TEST_SET_FILES, benchmark_material
 
     out = benchmark_material(stream=io.StringIO(), repeats=3)
-    test = simset.load_compact_set(FINE_TEST_SET_FILE)
+    test = simset.concat_compact_sets(simset.load_compact_set(p) for p in FINE_TEST_SET_FILES)
+    assert len(test.parameters) == 50 and test.meta["seed"] == [5, 7, 8]
     assert out["test_mesh"] == {"element_size_mm": 1.0, "divisions": 2, "substeps": 1}
     c10, k1, k2 = test.parameters[:, 0], test.parameters[:, 1], test.parameters[:, 2]
     base = out["mape_percent_range_centre_baseline"]
@@ -390,8 +391,8 @@ def test_benchmark_on_the_shipped_sets():
                                             abs=0.01)
     assert base["k1_kpa"] == pytest.approx(100 * np.mean(np.abs(110 - k1) / k1), abs=0.01)
     assert base["k2"] == pytest.approx(100 * np.mean(np.abs(600 - k2) / k2), abs=0.01)
-    assert out["n_test_simulations"] == len(test.parameters) and out["test_seed"] != out[
-        "train_seed"]
+    assert out["n_test_simulations"] == len(test.parameters)
+    assert out["train_seed"] not in out["test_seed"]
     m = out["mape_percent"]
     assert m["c10_kpa"] < 0.5 * base["c10_kpa"] and m["k2"] < 0.75 * base["k2"]
     assert 0 < out["rom"]["held_out_relative_error_median"] < 0.1
@@ -433,3 +434,18 @@ def test_shipped_estimator_is_reproducible(tmp_path):
             assert np.allclose(W1, W2, rtol=1e-9, atol=1e-12)
             assert np.allclose(b1, b2, rtol=1e-9, atol=1e-12)
     assert np.allclose(est.residual_std_unit, shipped.residual_std_unit, rtol=1e-9)
+
+
+def test_concat_compact_sets_pools_and_checks():
+    from skcornea.tonometry.material import FINE_TEST_SET_FILES, TEST_SET_FILE
+
+    a, b = (simset.load_compact_set(p) for p in FINE_TEST_SET_FILES[:2])
+    c = simset.concat_compact_sets([a, b])
+    assert len(c.parameters) == len(a.parameters) + len(b.parameters) == c.meta["n"]
+    assert np.array_equal(c.deformation_mm[len(a.parameters):], b.deformation_mm)
+    assert c.meta["seed"] == [a.meta["seed"], b.meta["seed"]] and len(c.observables) == 40
+    assert simset.concat_compact_sets([a]) is a
+    with pytest.raises(ValueError, match="options"):
+        simset.concat_compact_sets([a, simset.load_compact_set(TEST_SET_FILE)])
+    with pytest.raises(ValueError, match="empty"):
+        simset.concat_compact_sets([])

@@ -4,8 +4,8 @@ r"""Workflows of the material estimator: train it, benchmark it, apply it to a C
   compact training set :data:`TRAIN_SET_FILE`) and, for the multi-fidelity correction, paired
   coarse/fine sets (:data:`PAIR_SET_FILES`), reproducible from the seed of
   :class:`~skcornea.tonometry.estimator.EstimatorOptions`; ``skcornea tonometry train``.
-- :func:`benchmark_material`: on an independent simulated test set (default
-  :data:`FINE_TEST_SET_FILE`, another Latin-hypercube seed on the fine mesh, used neither for
+- :func:`benchmark_material`: on independent simulated test sets (default
+  :data:`FINE_TEST_SET_FILES`, other Latin-hypercube seeds on the fine mesh, used neither for
   the ROM nor for the network): the ROM's held-out sequence error, the MAPE of C10, k1, k2
   (targets of issue 8: 8 %, 30 %, 25 %), the inference time per eye; ``skcornea bench
   material``.
@@ -24,11 +24,12 @@ import numpy as np
 from skcornea.tonometry.estimator import (ESTIMATOR_FILE, MaterialEstimator, build_estimator,
                                           estimate_from_deformation, load_estimator)
 from skcornea.tonometry.rom import fit_rom
-from skcornea.tonometry.simset import MATERIAL_NAMES, PARAMETER_NAMES, load_compact_set
+from skcornea.tonometry.simset import (MATERIAL_NAMES, PARAMETER_NAMES, concat_compact_sets,
+                                       load_compact_set)
 from skcornea.tonometry.wiop import ExtrapolationWarning
 
 __all__ = ["TRAIN_SET_FILE", "TEST_SET_FILE", "MESH_CHECK_FILES", "PAIR_SET_FILES",
-           "FINE_TEST_SET_FILE", "FINER_TEST_SET_FILE", "load_pairs",
+           "FINE_TEST_SET_FILE", "FINE_TEST_SET_FILES", "FINER_TEST_SET_FILE", "load_pairs",
            "train_material_estimator",
            "benchmark_material", "estimate_material", "mape"]
 
@@ -52,6 +53,12 @@ mesh (44 pairs)."""
 FINE_TEST_SET_FILE = _DATA / "airpuff_set_test_fine.npz"
 """The independent test set at the fine level (``--n 20 --seed 5 --element-size 1.0
 --divisions 2``; used for nothing else): the default of ``skcornea bench material``."""
+FINE_TEST_SET_FILES = (FINE_TEST_SET_FILE, _DATA / "airpuff_set_test_fine_s7.npz",
+                       _DATA / "airpuff_set_test_fine_s8.npz")
+"""The pooled independent fine-level test sets, the default of ``skcornea bench material``:
+:data:`FINE_TEST_SET_FILE` and ``--n 20 --seed 7`` and ``--n 10 --seed 8`` on the same mesh
+(50 simulations; the two later ones simulated after the estimator was fixed, to narrow the
+MAPE's standard error, and used for nothing else)."""
 FINER_TEST_SET_FILE = _DATA / "airpuff_set_test_fine07.npz"
 """The first 8 samples of the same design on the 0.7 mm / 2-layer mesh (``--element-size 0.7
 --divisions 2 --chunk 8``): the bias the 1.0 mm fine level leaves."""
@@ -158,9 +165,12 @@ def benchmark_material(estimator=None, train_set=None, test_set=None, retrain=Fa
     ----------
     estimator : str, Path or MaterialEstimator, optional
         Default: the shipped one.
-    train_set, test_set : str or Path, optional
-        Default: the shipped training set and the shipped fine-level test set
-        (:data:`FINE_TEST_SET_FILE`; :data:`TEST_SET_FILE` is the training mesh's).
+    train_set : str or Path, optional
+        Default: the shipped training set.
+    test_set : str, Path or sequence of them, optional
+        Compact test sets, pooled (:func:`~skcornea.tonometry.simset.concat_compact_sets`);
+        default the shipped fine-level ones, :data:`FINE_TEST_SET_FILES`
+        (:data:`TEST_SET_FILE` is the training mesh's).
     retrain : bool
         Rebuild the estimator from ``train_set`` (and ``pairs``) first (and time it).
     stream : file-like, optional
@@ -174,7 +184,10 @@ def benchmark_material(estimator=None, train_set=None, test_set=None, retrain=Fa
     dict
     """
     train = load_compact_set(train_set or TRAIN_SET_FILE)
-    test = load_compact_set(test_set or FINE_TEST_SET_FILE)
+    if test_set is None:
+        test_set = FINE_TEST_SET_FILES
+    test = concat_compact_sets(load_compact_set(p) for p in (
+        [test_set] if isinstance(test_set, (str, Path)) else test_set))
     if retrain:
         est = train_material_estimator(train_set, options=None, pairs=pairs)
     elif estimator is None or isinstance(estimator, (str, Path)):

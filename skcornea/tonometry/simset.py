@@ -364,6 +364,49 @@ class CompactSet:
         return self.deformation_mm.reshape(self.deformation_mm.shape[0], -1).astype(float)
 
 
+def concat_compact_sets(sets):
+    """One :class:`CompactSet` of several (e.g. test sets of different seeds, pooled).
+
+    Parameters
+    ----------
+    sets : sequence of CompactSet
+        On the same positions, times and mesh options.
+
+    Returns
+    -------
+    CompactSet
+        ``meta``: ``seed`` (the list of the parts' seeds), ``n`` (the total), ``options`` and
+        ``parts`` (each part's meta); ``indices`` as in the parts.
+
+    Raises
+    ------
+    ValueError
+        No sets, or parts that differ in positions, times or mesh options (naming them).
+    """
+    sets = list(sets)
+    if not sets:
+        raise ValueError("sets: empty; give at least one compact set")
+    first = sets[0]
+    for k, s in enumerate(sets[1:], 1):
+        for name in ("positions_mm", "times_ms"):
+            a, b = getattr(first, name), getattr(s, name)
+            if a.shape != b.shape or not np.allclose(a, b):
+                raise ValueError(f"sets[{k}].{name} differ from sets[0]'s")
+        if s.meta.get("options") != first.meta.get("options"):
+            raise ValueError(f"sets[{k}] was simulated with options {s.meta.get('options')}, "
+                             f"sets[0] with {first.meta.get('options')}")
+    if len(sets) == 1:
+        return first
+    meta = {"seed": [s.meta.get("seed") for s in sets],
+            "n": int(sum(len(s.parameters) for s in sets)),
+            "options": first.meta.get("options"), "parts": [s.meta for s in sets]}
+    return CompactSet(parameters=np.vstack([s.parameters for s in sets]),
+                      deformation_mm=np.concatenate([s.deformation_mm for s in sets]),
+                      positions_mm=first.positions_mm, times_ms=first.times_ms,
+                      observables=[o for s in sets for o in s.observables], meta=meta,
+                      indices=np.concatenate([s.indices for s in sets]))
+
+
 def load_compact_set(path):
     """Read a :class:`CompactSet`; ``path`` may be a compact file or a set folder (then the
     finished samples on the default positions of the shipped estimator)."""
