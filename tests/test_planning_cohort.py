@@ -63,9 +63,10 @@ def fake(monkeypatch):
     return f
 
 
+# --------------------------------------------------------------------------- against the clinic, first order
 def _synthetic_run(path, f_true=0.2, outlier=None):
-    """eyes.csv of 12 eyes (6 patients) whose measured change is (1 + f_true) times the
-    simulated one, patient ``outlier`` (1 + 2 f_true)."""
+    """An eyes.csv of 12 eyes (6 patients, PRK/LASIK) whose measured change is exactly
+    (1 + f_true) times the simulated one, except patient ``outlier`` (1 + 2 f_true)."""
     cols = ("eye", "procedure", "status", "sphere_D", "cylinder_D", "axis_deg", "se_D",
             "km_pre_sim_D", "km_post_sim_D", "km_pre_meas_D", "km_post_meas_D")
     rows = []
@@ -75,14 +76,61 @@ def _synthetic_run(path, f_true=0.2, outlier=None):
         se = sph + 0.5 * cyl
         d_sim = 0.7 * 0.895 * se * (1.0 + 0.02 * k)
         g = 2 * f_true if patient_of(eye) == outlier else f_true
-        rows.append((eye, "PRK", "complete", sph, cyl, 90.0, se, 43.0, 43.0 + d_sim, 43.0,
-                     43.0 + (1.0 + g) * d_sim))
+        rows.append((eye, "PRK" if k % 2 else "LASIK", "complete", sph, cyl, 90.0, se, 43.0,
+                     43.0 + d_sim, 43.0, 43.0 + (1.0 + g) * d_sim))
     path.mkdir(parents=True, exist_ok=True)
     with open(path / "eyes.csv", "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(cols)
         w.writerows(rows)
     return path
+
+
+def test_lopo_comparison_recovers_a_known_efficacy(tmp_path):
+    r = lopo_comparison(_synthetic_run(tmp_path / "run"))
+    for e in r["eyes"]:
+        assert e["f_lopo"] == pytest.approx(0.2, abs=1e-12)
+        # planned: a = dK_int / dK_pred and dK_pred = dK_meas here, so the error vanishes
+        assert e["error_planned_D"] == pytest.approx(0.0, abs=1e-12)
+        d_int = 0.3375 / 0.377 * e["se_D"]
+        assert e["error_nominal_D"] == pytest.approx(e["change_meas_D"] - d_int, abs=1e-12)
+    assert r["procedures"]["All"]["n"] == 12 and r["procedures"]["All"]["patients"] == 6
+    assert "PRK" in lopo_table(r)
+
+
+def test_lopo_comparison_leaves_the_patient_out(tmp_path):
+    r = lopo_comparison(_synthetic_run(tmp_path / "run", f_true=0.1, outlier="P01"))
+    by_eye = {e["eye"]: e for e in r["eyes"]}
+    # P01 (R01, R02): fitted on the 10 consistent eyes only -> exactly 0.1, and its own
+    # (stronger) response is then not planned for
+    for eye in ("R01", "R02"):
+        assert by_eye[eye]["f_lopo"] == pytest.approx(0.1, abs=1e-12)
+        assert abs(by_eye[eye]["error_planned_D"]) > 1e-3
+    # the other folds contain P01: their fit lies between 0.1 and 0.2
+    assert 0.1 < by_eye["R05"]["f_lopo"] < 0.2
+    with pytest.raises(ValueError, match="no eyes.csv"):
+        lopo_comparison(tmp_path / "nowhere")
+
+
+def test_cli_lopo_on_the_committed_run(tmp_path):
+    from pathlib import Path
+
+    from skcornea.cli import main
+
+    run = Path(__file__).resolve().parents[1] / "validation" / "cohort-default-mesh"
+    if not (run / "eyes.csv").is_file():
+        pytest.skip("no validation/cohort-default-mesh/ in this checkout")
+    out = tmp_path / "lopo.json"
+    assert main(["-q", "plan", "--lopo", str(run), "--json", str(out)]) == 0
+    r = json.loads(out.read_text())
+    rows = list(csv.DictReader((run / "eyes.csv").open()))
+    # the visible eyes (a measured post-op Km) whose simulation completed
+    n = sum(1 for e in rows if e["km_post_meas_D"] not in ("", None) and e["status"] == "complete")
+    assert 35 <= n <= 40
+    assert r["procedures"]["All"]["n"] == n
+    r01 = next(e for e in r["eyes"] if e["eye"] == "R01")
+    # R01: Km 42.8 -> 41.0 D measured, SE -1.50 D (the cohort tables), by hand
+    assert r01["error_nominal_D"] == pytest.approx((41.0 - 42.8) - 0.3375 / 0.377 * -1.5)
 
 
 # --------------------------------------------------------------------------- gap models

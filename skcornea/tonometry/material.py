@@ -52,7 +52,7 @@ PAIR_SET_FILES = (MESH_CHECK_FILES,
 mesh (44 pairs)."""
 FINE_TEST_SET_FILE = _DATA / "airpuff_set_test_fine.npz"
 """The independent test set at the fine level (``--n 20 --seed 5 --element-size 1.0
---divisions 2``; used for nothing else): the default of ``skcornea bench material``."""
+--divisions 2``; used for nothing else): the first of :data:`FINE_TEST_SET_FILES`."""
 FINE_TEST_SET_FILES = (FINE_TEST_SET_FILE, _DATA / "airpuff_set_test_fine_s7.npz",
                        _DATA / "airpuff_set_test_fine_s8.npz")
 """The pooled independent fine-level test sets, the default of ``skcornea bench material``:
@@ -216,6 +216,7 @@ def benchmark_material(estimator=None, train_set=None, test_set=None, retrain=Fa
         stds.append([r[n + "_std"] for n in MATERIAL_NAMES])
     estimates, stds = np.array(estimates), np.array(stds)
     err = mape(estimates, truth)
+    rel = estimates / truth - 1.0
     # the ROM's own z of the test parameters through the network: the error the network alone
     # makes where the ROM is exact
     c_rom = rom.representation(test.parameters)
@@ -254,9 +255,9 @@ def benchmark_material(estimator=None, train_set=None, test_set=None, retrain=Fa
                    "projection_error_median": round(float(np.median(proj_err)), 5)},
            "mape_percent": {n: round(float(v), 2) for n, v in zip(MATERIAL_NAMES, err)},
            "rms_relative_error_percent": {n: round(float(v), 2) for n, v in zip(
-               MATERIAL_NAMES, 100 * np.sqrt(np.mean((estimates / truth - 1) ** 2, axis=0)))},
+               MATERIAL_NAMES, 100 * np.sqrt(np.mean(rel ** 2, axis=0)))},
            "mape_standard_error_percent": {n: round(float(v), 2) for n, v in zip(
-               MATERIAL_NAMES, 100 * np.std(np.abs(estimates / truth - 1), axis=0, ddof=1)
+               MATERIAL_NAMES, 100 * np.std(np.abs(rel), axis=0, ddof=1)
                / np.sqrt(len(truth)))},
            "targets_percent": targets,
            "met": {n: bool(v <= targets[n]) for n, v in zip(MATERIAL_NAMES, err)},
