@@ -27,7 +27,8 @@ or into ``--json FILE``::
     skcornea alpins cohort [COHORT_DIR] [--convention correction|appendix|both] [--json FILE]
     skcornea tonometry simulate-set --out DIR --n N [--chunk K] [--seed S]
     skcornea tonometry train [--set FILE] [--out FILE] [--pairs COARSE FINE ... | --single-fidelity]
-    skcornea material estimate SEQUENCE [--eye R13 | --km D --cct UM] [--iop P]
+    skcornea material estimate SEQUENCE [--eye R13 | --km D --cct UM [--cylinder C --axis A]]
+                               [--iop P]
     skcornea bench material [--test-set FILE ...] [--estimator FILE ...]
     skcornea bench airpuff [--levels H:N,...] [--cache DIR]
 """
@@ -590,10 +591,11 @@ def _material_estimate(args):
         topo = load_eye(args.eye).topography
     elif args.km is not None or args.cct is not None:
         topo = {"km_d": args.km, "cct_um": args.cct,
-                "posterior_radius_mm": args.posterior_radius}
+                "posterior_radius_mm": args.posterior_radius, "cylinder_d": args.cylinder,
+                "flat_axis_deg": args.axis}
         topo = {k: v for k, v in topo.items() if v is not None}
     result = estimate_material(seq, topo, args.iop, load_estimator(args.estimator),
-                               args.allow_extrapolation)
+                               args.allow_extrapolation, keratometry=args.keratometry)
     _emit({"sequence": str(args.sequence), **result}, args.json)
     return 0
 
@@ -613,6 +615,12 @@ def _add_material_parser(sub):
     e.add_argument("--cct", type=float, help="central corneal thickness [um]")
     e.add_argument("--posterior-radius", type=float,
                    help="posterior apical radius [mm] (default 0.81 x the anterior one)")
+    e.add_argument("--cylinder", type=float,
+                   help="anterior keratometric cylinder K2 - K1 [D] (default 0)")
+    e.add_argument("--axis", type=float, help="flat axis of the cylinder [deg] (default 0)")
+    e.add_argument("--keratometry", choices=["mean", "imaged_meridian"], default="mean",
+                   help="geometry input of a toric cornea: Km (default) or the power of the"
+                   " horizontal meridian the Corvis images (docs/tonometry.rst)")
     e.add_argument("--iop", type=float, help="IOP [mmHg] (default: the file's, else wIOP)")
     e.add_argument("--allow-extrapolation", action="store_true",
                    help="accept a time of max velocity outside Eq. (1)'s range (warned)")
@@ -651,9 +659,10 @@ def _add_tonometry_parser(sub):
     tr.add_argument("--out", help="estimator file to write (default: the shipped one)")
     tr.add_argument("--seed", type=int, default=0, help="seed (default 0, the shipped one)")
     tr.add_argument("--pairs", nargs=2, action="append", metavar=("COARSE", "FINE"),
-                    help="paired sets (the same design on the training mesh and a finer one;"
-                    " repeatable): correct the ROM to the finer mesh (multi-fidelity;"
-                    " default: the shipped pairs on the 1.0 mm / 2-layer mesh)")
+                    help="paired sets (the same design on two meshes; repeatable): correct"
+                    " the ROM to the finer mesh (multi-fidelity); pairs of several mesh"
+                    " combinations must chain from the training mesh up, each level correcting"
+                    " the previous one (default: the shipped pairs)")
     tr.add_argument("--single-fidelity", action="store_true",
                     help="no pairs: the ROM of the training mesh alone (the estimator before"
                     " the multi-fidelity correction)")

@@ -259,6 +259,15 @@ class Keratometry:
         """Keratometric cylinder K2 - K1 >= 0 [D], along :attr:`flat_axis_deg`."""
         return self.k2_d - self.k1_d
 
+    def meridian_power_d(self, meridian_deg):
+        r"""Power of the meridian at ``meridian_deg`` [D], the sphero-cylinder's meridional
+        power (textbook; e.g. Keating, *Geometric, Physical, and Visual Optics*):
+
+        .. math:: K(\theta) = K_1 + (K_2 - K_1) \sin^2(\theta - \alpha_{flat}).
+        """
+        return self.k1_d + self.cylinder_d * np.sin(np.radians(meridian_deg
+                                                               - self.flat_axis_deg)) ** 2
+
     @property
     def steep_axis_deg(self):
         """Axis of the steep meridian [deg], in [0, 180)."""

@@ -267,3 +267,20 @@ def test_computed_ablation_depth_must_fit_the_bed():
     mild = _eye(TreatmentPlan(Procedure.LASIK, Refraction(-2.0, 0.0, 0.0), cad_um=None,
                               flap=LasikFlap(8.5, 110.0, 4.0, 90.0)), _topo(cct_um=540.0))
     assert ablation_depth(mild).central_depth_um > 20.0
+
+
+@pytest.mark.parametrize("meridian_deg", [0.0, 30.0, 90.0, 135.0])
+def test_meridian_power_is_the_biconic_normal_curvature(meridian_deg):
+    """The power of a meridian equals 337.5 x the normal curvature at the apex of the biconic
+    the keratometry builds, along that meridian (second difference of the sag: an
+    independent oracle); and K1, K2 at the flat and steep axes."""
+    from skcornea.geometry import biconic_from_keratometry
+
+    k = Keratometry(42.3, 45.0, 29.3)
+    surf = biconic_from_keratometry(k, -0.18)
+    c, s = np.cos(np.radians(meridian_deg)), np.sin(np.radians(meridian_deg))
+    h = 1e-3
+    curvature = -(surf(h * c, h * s) - 2 * surf(0.0, 0.0) + surf(-h * c, -h * s)) / h ** 2
+    assert k.meridian_power_d(meridian_deg) == pytest.approx(337.5 * curvature, rel=1e-6)
+    assert k.meridian_power_d(29.3) == pytest.approx(42.3)
+    assert k.meridian_power_d(119.3) == pytest.approx(45.0)

@@ -8,6 +8,7 @@ estimator and sets are exercised as they are.  The benchmark figures come from
 
 import json
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -295,6 +296,41 @@ def test_estimator_warns_and_refuses(toy_estimator):
         estimate_from_deformation(late, T_MS, *p[4:], estimator=est)
 
 
+def test_geometry_input_of_a_toric_cornea(toy_estimator):
+    """The imaged meridian's power and radius ratio against Km's, by hand; a dict topography
+    with a cylinder gives what the SummaryTopography gives; without cylinder the two choices
+    agree exactly."""
+    from skcornea.eye import Keratometry, SummaryTopography
+    from skcornea.tonometry.estimator import geometry_of
+    from skcornea.tonometry.material import estimate_material
+
+    topo = SummaryTopography(Keratometry(42.5, 45.5, 30.0), 540.0, posterior_radius_mm=6.4)
+    k0 = 42.5 + 3.0 * np.sin(np.radians(30.0)) ** 2  # 43.25 D along 0-180 deg
+    assert geometry_of(topo, "imaged_meridian") == pytest.approx((k0, 540.0, 6.4 / (337.5 / k0)))
+    assert geometry_of(topo) == pytest.approx((44.0, 540.0, 6.4 / (337.5 / 44.0)))
+    with pytest.raises(ValueError, match="'steepest' is not a valid KeratometryInput"):
+        geometry_of(topo, "steepest")
+    p = latin_hypercube(1, seed=13)[0]
+    seq = CorvisSequence(T_MS, DEFAULT_POSITIONS_MM, _world(p[None])[0], p[3], {}, "")
+    with pytest.warns(ExtrapolationWarning, match="cylinder_d = 3 D exceeds 2 D"):
+        a = estimate_material(seq, topo, estimator=toy_estimator, keratometry="imaged_meridian")
+    with pytest.warns(ExtrapolationWarning, match="cylinder_d = 3 D"):
+        b = estimate_material(seq, {"km_d": 44.0, "cct_um": 540.0, "posterior_radius_mm": 6.4,
+                                    "cylinder_d": 3.0, "flat_axis_deg": 30.0},
+                              estimator=toy_estimator, keratometry="imaged_meridian")
+    assert a["c10_kpa"] == b["c10_kpa"] and a["geometry"] == b["geometry"]
+    assert a["geometry"]["km_d"] == pytest.approx(k0) and a["extrapolating"] == ["cylinder_d"]
+    assert a["geometry"]["topography_km_d"] == pytest.approx(44.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ExtrapolationWarning)  # 3 D is allowed with 3.5
+        estimate_material(seq, topo, estimator=toy_estimator, cylinder_tolerance_d=3.5)
+    plain = {"km_d": 44.0, "cct_um": 540.0}
+    m = estimate_material(seq, plain, estimator=toy_estimator, keratometry="mean")
+    i = estimate_material(seq, plain, estimator=toy_estimator)
+    assert m["c10_kpa"] == i["c10_kpa"] and m["geometry"]["posterior_ratio"] == pytest.approx(
+        i["geometry"]["posterior_ratio"])
+
+
 # ------------------------------------------------------------------------------------------
 # Corvis reader
 
@@ -372,6 +408,15 @@ def test_shipped_estimator_on_the_shipped_example(capsys):
     # a geometry outside the training ranges is warned about, not silently used
     with pytest.warns(ExtrapolationWarning, match="cct_um = 400"):
         main(["material", "estimate", str(EXAMPLE_SEQUENCE_FILE), "--km", "44", "--cct", "400"])
+    capsys.readouterr()
+    # a cylinder from the command line: warned above 2 D; the imaged meridian on request
+    with pytest.warns(ExtrapolationWarning, match="cylinder_d = 2.5 D exceeds 2 D"):
+        main(["material", "estimate", str(EXAMPLE_SEQUENCE_FILE), "--km", "43.8", "--cct",
+              "565", "--cylinder", "2.5", "--axis", "0", "--keratometry", "imaged_meridian"])
+    toric = json.loads(capsys.readouterr().out)
+    assert toric["extrapolating"] == ["cylinder_d"]
+    assert toric["geometry"]["km_d"] == pytest.approx(42.55)  # K1 along the flat horizontal
+    assert toric["geometry"]["keratometry"] == "imaged_meridian"
 
 
 def test_benchmark_on_the_shipped_sets():
@@ -379,12 +424,13 @@ def test_benchmark_on_the_shipped_sets():
     estimator beats the uninformed guess on C10 and k2 (the figures are `bench material`'s)."""
     import io
 
-    from skcornea.tonometry.material import FINE_TEST_SET_FILES, benchmark_material
+    from skcornea.tonometry.material import FINER_TEST_SET_FILES, benchmark_material
 
     out = benchmark_material(stream=io.StringIO(), repeats=3)
-    test = simset.concat_compact_sets(simset.load_compact_set(p) for p in FINE_TEST_SET_FILES)
+    test = simset.concat_compact_sets(simset.load_compact_set(p) for p in FINER_TEST_SET_FILES)
     assert len(test.parameters) == 50 and test.meta["seed"] == [5, 7, 8]
-    assert out["test_mesh"] == {"element_size_mm": 1.0, "divisions": 2, "substeps": 1}
+    assert out["test_mesh"] == {"element_size_mm": 0.7, "divisions": 2, "substeps": 1}
+    assert out["fine_mesh"] == out["test_mesh"]
     c10, k1, k2 = test.parameters[:, 0], test.parameters[:, 1], test.parameters[:, 2]
     base = out["mape_percent_range_centre_baseline"]
     assert base["c10_kpa"] == pytest.approx(100 * np.mean(np.abs(math.sqrt(1200) - c10) / c10),
@@ -399,26 +445,29 @@ def test_benchmark_on_the_shipped_sets():
 
 
 def test_shipped_estimator_is_corrected_to_the_fine_mesh():
-    """The shipped estimator is the multi-fidelity one (coarse training set + the shipped pairs
-    on the 1.0 mm / 2-layer mesh): its shape check accepts the fine-level test sequences (the
-    coarse-only estimator flagged every one of them), and its corrected ROM is nearer these
-    sequences than the training mesh's test sequences."""
+    """The shipped estimator is the multi-fidelity one, corrected in two levels (coarse training
+    set -> the 1.0 mm / 2-layer mesh -> the 0.7 mm / 2-layer mesh): its shape check accepts the
+    finest level's test sequences (the coarse-only estimator flagged every 1.0 mm one), and its
+    corrected ROM is nearer them than the 1.0 mm ones and those nearer than the training mesh's
+    test sequences."""
     import io
 
-    from skcornea.tonometry.material import (FINE_TEST_SET_FILE, PAIR_SET_FILES, TEST_SET_FILE,
+    from skcornea.tonometry.material import (FINE_TEST_SET_FILE, FINER_TEST_SET_FILE,
+                                             PAIR_SET_FILES, TEST_SET_FILE,
                                              benchmark_material, load_pairs)
 
     est = load_estimator()
     mf = est.info["multi_fidelity"]
-    (P, _, _), (coarse, fine) = load_pairs(PAIR_SET_FILES)
-    assert mf["n_pairs"] == len(P) and mf["fine_mesh"] == fine
-    assert fine == {"element_size_mm": 1.0, "divisions": 2, "substeps": 1} != coarse
-    out_f = benchmark_material(test_set=FINE_TEST_SET_FILE, stream=io.StringIO(), repeats=1)
-    out_c = benchmark_material(test_set=TEST_SET_FILE, stream=io.StringIO(), repeats=1)
-    assert out_f["extrapolation_flags_on_test_set"].get("sequence_shape", 0) <= 2
-    # the corrected ROM is nearer the fine sequences than the coarse ones
-    assert (out_f["rom"]["held_out_relative_error_median"]
-            < out_c["rom"]["held_out_relative_error_median"])
+    levels, meshes = load_pairs(PAIR_SET_FILES)
+    assert mf["n_pairs"] == sum(len(lv[0]) for lv in levels) and mf["meshes"] == meshes
+    assert mf["fine_mesh"] == meshes[-1] and len(mf["levels"]) == len(levels) == 2
+    assert [m["element_size_mm"] for m in meshes] == [1.5, 1.0, 0.7]
+    out = {name: benchmark_material(test_set=path, stream=io.StringIO(), repeats=1)
+           for name, path in (("0.7", FINER_TEST_SET_FILE), ("1.0", FINE_TEST_SET_FILE),
+                              ("1.5", TEST_SET_FILE))}
+    assert out["0.7"]["extrapolation_flags_on_test_set"].get("sequence_shape", 0) <= 2
+    rom = [out[k]["rom"]["held_out_relative_error_median"] for k in ("0.7", "1.0", "1.5")]
+    assert rom[0] < rom[1] < rom[2]
 
 
 @pytest.mark.slow
@@ -449,3 +498,37 @@ def test_concat_compact_sets_pools_and_checks():
         simset.concat_compact_sets([a, simset.load_compact_set(TEST_SET_FILE)])
     with pytest.raises(ValueError, match="empty"):
         simset.concat_compact_sets([])
+
+
+def test_committed_cylinder_study_is_recomputed(tmp_path, capsys):
+    """validation/airpuff-cylinder/: the committed table is recomputed from the committed runs
+    with the shipped estimator, and what the docs and CYLINDER_TOLERANCE_D draw from it holds:
+    the tolerance is the largest cylinder (in 0.25 D steps) at which the largest per-dioptre
+    bias of C10 and of k2 (Km input) stays under half the estimator's RMS error on its test
+    sets; the imaged meridian's power does not reduce C10's bias on R51 in every variant (why
+    it is not the default)."""
+    import importlib.util
+    import io
+    from pathlib import Path
+
+    from skcornea.tonometry.material import CYLINDER_TOLERANCE_D, benchmark_material
+
+    v = Path(__file__).resolve().parents[1] / "validation" / "airpuff-cylinder"
+    if not (v / "cylinder.json").exists():
+        pytest.skip("no validation/airpuff-cylinder/ in this checkout")
+    spec = importlib.util.spec_from_file_location("cylinder_study", v / "cylinder.py")
+    study = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(study)
+    out = study.report(v / "runs", None, tmp_path / "c.json")
+    assert json.loads((tmp_path / "c.json").read_text()) == json.loads(
+        (v / "cylinder.json").read_text())
+    toric = [r for r in out["rows"] if r["cylinder_d"] > 0]
+    rms = benchmark_material(stream=io.StringIO(), repeats=1)["rms_relative_error_percent"]
+    per_d = {n: max(abs(r["mean"][n + "_change_percent"]) / r["cylinder_d"] for r in toric)
+             for n in ("c10_kpa", "k2")}
+    tolerance = min(0.5 * rms[n] / per_d[n] for n in per_d)
+    assert CYLINDER_TOLERANCE_D == math.floor(4 * tolerance) / 4
+    r51 = [r for r in toric if r["eye"] == "R51"]
+    assert len(r51) == 3 and any(
+        abs(r["imaged_meridian"]["c10_kpa_change_percent"])
+        >= abs(r["mean"]["c10_kpa_change_percent"]) for r in r51)

@@ -74,6 +74,44 @@ def test_corrected_rom_and_selection_on_a_stand_in_with_known_discrepancy():
     assert coarse.relative_error(Pt, world(Pt, False))[0].max() < 1e-8
 
 
+def test_chained_correction_reaches_the_finest_level():
+    """Three "meshes" of the stand-in above, each finer one the previous one's sequences times
+    exp(a_k . xi + c_k): the estimator corrected through both levels (15 coarse/medium pairs,
+    then 12 medium/fine pairs of another design) reproduces unseen fine sequences to
+    round-off; corrected through the first level only, it is off by the second discrepancy."""
+    u = np.linalg.qr(np.random.default_rng(0).normal(size=(140 * 9, 1)))[0][:, 0]
+    a = (np.array([0.04, -0.02, 0.01, 0.03, 0.0, -0.05, 0.02]),
+         np.array([-0.01, 0.02, 0.0, 0.01, 0.015, 0.0, -0.02]))
+    c = (0.06, 0.02)
+
+    def world(P, level):
+        xi = log_unit_inputs(P, R)
+        g = -1 + xi[:, 0] ** 2 - xi[:, 3] + 0.5 * xi[:, 1] * xi[:, 4]
+        for k in range(level):
+            g = g + xi @ a[k] + c[k]
+        return np.exp(g)[:, None] * u
+
+    P, Pp, Pq, Pt = (latin_hypercube(n, R, s) for n, s in ((80, 1), (15, 2), (12, 4), (10, 3)))
+    opts = EstimatorOptions(n_training=200, n_validation=50, n_members=1, epochs=1,
+                            hidden=(4,), rom_degrees=(2,), rom_ridges=(0.0,),
+                            discrepancy_ridges=(0.0, 1e-2), cv_folds=3)
+    one = (Pp, world(Pp, 0), world(Pp, 1))
+    two = (Pq, world(Pq, 1), world(Pq, 2))
+    chained = build_estimator(P, world(P, 0), np.zeros(9), T_MS, opts, pairs=[one, two])
+    first = build_estimator(P, world(P, 0), np.zeros(9), T_MS, opts, pairs=one)
+    assert chained.rom.relative_error(Pt, world(Pt, 2))[0].max() < 1e-8
+    assert first.rom.relative_error(Pt, world(Pt, 1))[0].max() < 1e-8
+    assert first.rom.relative_error(Pt, world(Pt, 2))[0].min() > 1e-3
+    mf = chained.info["multi_fidelity"]
+    assert mf["n_pairs"] == 27 and [lv["n_pairs"] for lv in mf["levels"]] == [15, 12]
+    assert all(lv["discrepancy_degree"] == 1 for lv in mf["levels"])
+    # the z range the estimator checks is that of every simulation carried to the fine level:
+    # here exactly the fine encodings of all 107 designs
+    z = chained.rom.encode(world(np.vstack([P, Pp, Pq]), 2))
+    assert np.allclose(chained.coef_min, z.min(axis=0), rtol=1e-9, atol=1e-12)
+    assert np.allclose(chained.coef_max, z.max(axis=0), rtol=1e-9, atol=1e-12)
+
+
 def test_discrepancy_refuses_bad_input():
     P = latin_hypercube(10, R, 1)
     z = np.zeros((10, 3))
@@ -152,8 +190,9 @@ def test_multi_fidelity_estimator_on_toy_fine_sequences(toy_pair_estimators):
     assert np.all(mf_ < 0.8 * sf) and np.all(mf_ < sc + 3.0) and np.all(mc > sc)
     mf = multi.info["multi_fidelity"]
     assert mf["n_pairs"] == 12 and single.info["multi_fidelity"] is None
-    assert (mf["pairs_loo_corrected_relative_error_mean"]
-            < 0.2 * mf["pairs_uncorrected_relative_error_mean"])
+    assert len(mf["levels"]) == 1
+    assert (mf["levels"][0]["pairs_loo_corrected_relative_error_mean"]
+            < 0.2 * mf["levels"][0]["pairs_uncorrected_relative_error_mean"])
     assert multi.rom is not None and multi.rom.weights.shape == single.rom.weights.shape
 
 
@@ -188,14 +227,27 @@ def test_load_pairs_checks_designs_and_meshes(tmp_path):
 
     coarse = {"element_size_mm": 1.5, "divisions": 1, "substeps": 1}
     fine = {"element_size_mm": 1.0, "divisions": 2, "substeps": 1}
-    (P, Sc, Sf), meshes = load_pairs([(write("c.npz", 3, coarse),
-                                       write("f.npz", 3, fine, drop=(1,)))])
-    assert len(P) == len(Sc) == len(Sf) == 3 and meshes == (coarse, fine)
+    finer = {"element_size_mm": 0.7, "divisions": 2, "substeps": 1}
+    [(P, Sc, Sf)], meshes = load_pairs([(write("c.npz", 3, coarse),
+                                         write("f.npz", 3, fine, drop=(1,)))])
+    assert len(P) == len(Sc) == len(Sf) == 3 and meshes == [coarse, fine]
     assert np.allclose(P, latin_hypercube(4, R, 3)[[0, 2, 3]])
+    # a chain, its pairs given in any order: 1.5:1 -> 1.0:2 (seeds 3, 4), 1.0:2 -> 0.7:2 (seed 4)
+    levels, meshes = load_pairs([(write("f4.npz", 4, fine), write("g4.npz", 4, finer, n=4)),
+                                 (write("c.npz", 3, coarse), write("f.npz", 3, fine)),
+                                 (write("c4.npz", 4, coarse), write("f4.npz", 4, fine))])
+    assert meshes == [coarse, fine, finer] and [len(lv[0]) for lv in levels] == [8, 4]
+    assert np.allclose(levels[1][0], latin_hypercube(4, R, 4))
     with pytest.raises(ValueError, match="designs differ"):
         load_pairs([(write("c.npz", 3, coarse), write("f4.npz", 4, fine))])
     with pytest.raises(ValueError, match="same mesh"):
         load_pairs([(write("c.npz", 3, coarse), write("c2.npz", 3, coarse))])
+    with pytest.raises(ValueError, match="do not form one chain"):  # two fine meshes of one
+        load_pairs([(write("c.npz", 3, coarse), write("f.npz", 3, fine)),
+                    (write("c.npz", 3, coarse), write("g.npz", 3, finer))])
+    with pytest.raises(ValueError, match="do not form one chain"):  # a gap: 1.5 -> 1.0, 0.7 -> 0.5
+        load_pairs([(write("c.npz", 3, coarse), write("f.npz", 3, fine)),
+                    (write("g.npz", 3, finer), write("h.npz", 3, dict(finer, divisions=3)))])
 
 
 # ------------------------------------------------------------------------------------------

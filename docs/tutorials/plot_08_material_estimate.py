@@ -73,12 +73,15 @@ print({k: est.info[k] for k in ("n_simulations", "pod_rank", "rom_degree",
                                 "rom_cv_relative_error_median", "training_seconds")})
 # %%
 # The shipped estimator is multi-fidelity: its ROM, fitted to the coarse-mesh training set, is
-# corrected to the 1.0 mm / 2-layer mesh by paired runs (:mod:`skcornea.tonometry.multifidelity`);
-# the example sequence was simulated on that finer mesh.
+# corrected level by level to finer meshes by paired runs, the same eyes simulated on two
+# meshes (:mod:`skcornea.tonometry.multifidelity`); the example sequence was simulated on the
+# finest of them.
 mf = est.info["multi_fidelity"]
-print(f"{mf['n_pairs']} pairs, fine mesh {mf['fine_mesh']}; coarse vs fine sequences"
-      f" {100 * mf['pairs_uncorrected_relative_error_mean']:.1f} % apart, corrected"
-      f" {100 * mf['pairs_loo_corrected_relative_error_mean']:.1f} % (leave-one-out)")
+for level in mf["levels"]:
+    print(f"{level['coarse_mesh']} -> {level['fine_mesh']}: {level['n_pairs']} pairs, their"
+          f" sequences {100 * level['pairs_uncorrected_relative_error_mean']:.1f} % apart,"
+          f" corrected {100 * level['pairs_loo_corrected_relative_error_mean']:.2f} %"
+          " (leave-one-out)")
 
 # %%
 # Inputs outside the training ranges
@@ -90,6 +93,19 @@ with warnings.catch_warnings(record=True) as caught:
     warnings.simplefilter("always", ExtrapolationWarning)
     thin = estimate_material(seq, {"km_d": 43.8, "cct_um": 420.0}, estimator=est)
 print("extrapolating:", thin["extrapolating"], "--", caught[0].message)
+
+# %%
+# A toric cornea
+# --------------
+# The training eyes have no cylinder.  Above 2 D of anterior cylinder the estimate is flagged
+# too: in the package's cylinder study a dioptre moves the shipped estimator's k2 by up to
+# 5.6 % and C10 by up to 1.5 % (:doc:`/tonometry`, "A cylinder the training eyes lack").
+with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always", ExtrapolationWarning)
+    toric = estimate_material(seq, {"km_d": 43.8, "cct_um": 565.0, "cylinder_d": 2.5,
+                                    "flat_axis_deg": 0.0}, estimator=est)
+print("extrapolating:", toric["extrapolating"], f"-- C10 {toric['c10_kpa']:.1f} kPa,"
+      f" k2 {toric['k2']:.0f} (the topography's cylinder is not an input of the network)")
 
 # %%
 # Without an IOP, wIOP

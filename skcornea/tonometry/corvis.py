@@ -15,13 +15,14 @@ JSON
      "positions_mm": [-4.0, -3.6, ..., 4.0],  # increasing, must cover the estimator's +-4 mm
      "deformation_mm": [[...], ...],          # n_frames rows of len(positions_mm) values
      "iop_mmhg": 16.0,                        # optional: a measured IOP (else wIOP, Eq. 1)
-     "topography": {"km_d": 43.3, "cct_um": 545, "posterior_radius_mm": 6.3},  # optional
+     "topography": {"km_d": 43.3, "cct_um": 545, "posterior_radius_mm": 6.3,  # optional;
+                    "cylinder_d": 1.1, "flat_axis_deg": 171},  # K2 - K1 and the flat axis
      "note": "..."}                           # optional, free text
 
 CSV
 ---
 Optional metadata lines ``# key = value`` (``iop_mmhg``, ``km_d``, ``cct_um``,
-``posterior_radius_mm``), then a header ``time_ms,<x_1>,<x_2>,...`` whose cells after the
+``posterior_radius_mm``, ``cylinder_d``, ``flat_axis_deg``), then a header ``time_ms,<x_1>,<x_2>,...`` whose cells after the
 first are the positions [mm], then one row per frame: its time [ms] and the deformations [mm].
 The frame rate is the inverse of the (uniform) time step.
 
@@ -42,21 +43,24 @@ import numpy as np
 from skcornea.tonometry.airpuff import CORVIS_FRAME_RATE_HZ, CORVIS_FRAMES
 
 __all__ = ["CorvisSequence", "read_sequence", "write_sequence_json", "sequence_from_result",
-           "EXAMPLE_SEQUENCE_FILE", "FRAME_RATE_TOLERANCE"]
+           "EXAMPLE_SEQUENCE_FILE", "FRAME_RATE_TOLERANCE", "TOPOGRAPHY_KEYS"]
+
+TOPOGRAPHY_KEYS = ("km_d", "cct_um", "posterior_radius_mm", "cylinder_d", "flat_axis_deg")
+"""The topography fields a sequence file may carry (all optional)."""
 
 FRAME_RATE_TOLERANCE = 0.005
 """Accepted relative deviation of the frame rate from 4330 frames/s."""
 
 EXAMPLE_SEQUENCE_FILE = Path(__file__).parent / "data" / "corvis_example.json"
 """A synthetic sequence: R13's Km and CCT (43.8 D, 565 um), Rp/Ra 0.81, C10 = 60 kPa, k1 = 110 kPa,
-k2 = 500, IOP 15 mmHg, simulated on the fine level of the shipped multi-fidelity estimator
-(1.0 mm, 2 stromal layers); the parameters are in its ``truth`` block (ignored by the reader).
+k2 = 500, IOP 15 mmHg, simulated on the finest level of the shipped multi-fidelity estimator
+(0.7 mm, 2 stromal layers); the parameters are in its ``truth`` block (ignored by the reader).
 Made by::
 
     from skcornea.tonometry.simset import SimulationSetOptions, sample_eye
     from skcornea.tonometry.airpuff import simulate_airpuff
     eye = sample_eye([60.0, 110.0, 500.0, 15.0, 43.8, 565.0, 0.81])  # R13: Km 43.8 D, CCT 565 um
-    o = SimulationSetOptions(element_size_mm=1.0, divisions=2)
+    o = SimulationSetOptions(element_size_mm=0.7, divisions=2)
     r = simulate_airpuff(eye, o.model_options(), None, o.airpuff_options())
     seq = sequence_from_result(r, iop_mmhg=15.0, topography={"km_d": 43.8, "cct_um": 565.0,
                                "posterior_radius_mm": 0.81 * 337.5 / 43.8}, note="...")
@@ -75,7 +79,8 @@ class CorvisSequence:
     deformation_mm : ndarray (n_frames, n_x)
     iop_mmhg : float or None
     topography : dict
-        Optional ``km_d``, ``cct_um``, ``posterior_radius_mm``.
+        Optional ``km_d``, ``cct_um``, ``posterior_radius_mm``, ``cylinder_d`` (anterior
+        K2 - K1 [D]), ``flat_axis_deg``.
     note : str
     """
 
@@ -133,7 +138,7 @@ class CorvisSequence:
 
 def _topography(meta, source):
     topo = {}
-    for key in ("km_d", "cct_um", "posterior_radius_mm"):
+    for key in TOPOGRAPHY_KEYS:
         if meta.get(key) is not None:
             try:
                 topo[key] = float(meta[key])

@@ -31,6 +31,7 @@ asphericities, whose Zernike coefficients are functions of these three numbers.
 """
 
 from dataclasses import asdict, dataclass, field
+from enum import Enum
 import json
 from pathlib import Path
 import time
@@ -47,7 +48,8 @@ from skcornea.tonometry.wiop import ExtrapolationWarning
 
 __all__ = ["DEFAULT_POSITIONS_MM", "ESTIMATOR_FILE", "EstimatorOptions", "MaterialEstimator",
            "material_to_unit", "material_from_unit", "build_estimator", "load_estimator",
-           "geometry_of", "estimate_from_deformation"]
+           "KeratometryInput", "CORVIS_MERIDIAN_DEG", "geometry_of",
+           "estimate_from_deformation"]
 
 DEFAULT_POSITIONS_MM = np.linspace(-4.0, 4.0, 21)
 """Meridian positions of the sequences [mm]: 0.4 mm apart over the central 8 mm (the
@@ -255,6 +257,21 @@ def load_estimator(path=None):
         rom_weights=a.get("rom_weights"))
 
 
+def _pair_levels(pairs):
+    """The correction levels of :func:`build_estimator`'s ``pairs``: [] for None, [pairs] for
+    one (parameters, coarse, fine) tuple of arrays, else the list."""
+    if pairs is None:
+        return []
+    if isinstance(pairs, tuple) and len(pairs) == 3 and all(
+            isinstance(a, np.ndarray) for a in pairs):
+        pairs = [pairs]
+    levels = [tuple(np.atleast_2d(np.asarray(a, dtype=float)) for a in level)
+              for level in pairs]
+    if any(len(level) != 3 for level in levels):
+        raise ValueError("pairs: each level is (parameters, coarse snapshots, fine snapshots)")
+    return levels
+
+
 def build_estimator(parameters, snapshots, positions_mm, times_ms, options=None, ranges=None,
                     progress=None, pairs=None):
     """ROM, ROM-generated training set and network ensemble from a simulation set.
@@ -268,19 +285,24 @@ def build_estimator(parameters, snapshots, positions_mm, times_ms, options=None,
     ranges : SamplingRanges, optional
     progress : callable, optional
         ``progress(message)``.
-    pairs : tuple, optional
-        (parameters (k, 7), coarse snapshots (k, n), fine snapshots (k, n)): the same samples
-        simulated on the training set's mesh and on a finer one.  Then the ROM is corrected to
-        the fine mesh (:mod:`~skcornea.tonometry.multifidelity`) before it generates the
-        network's training set, whose noise is the coarse ROM's and the correction's
-        cross-validated errors added in quadrature; the z range and standardisation are those
-        of the corrected training sequences and the fine pairs.
+    pairs : tuple or list of tuples, optional
+        One correction level, a tuple (parameters (k, 7), coarse snapshots (k, n), fine
+        snapshots (k, n)) of arrays: the same samples simulated on the training set's mesh and
+        on a finer one; or a list of such levels, a chain of ever finer meshes whose first
+        coarse mesh is the training set's and each later coarse mesh the previous fine one.
+        Then the ROM is corrected level by level to the finest mesh
+        (:mod:`~skcornea.tonometry.multifidelity`, :func:`~skcornea.tonometry.multifidelity.
+        corrected_rom` once per level) before it generates the network's training set, whose
+        noise is the coarse ROM's and every correction's cross-validated errors added in
+        quadrature; the z range and standardisation are those of the training sequences and of
+        every level's fine pairs, each carried to the finest mesh by the later corrections.
 
     Returns
     -------
     MaterialEstimator
         ``info`` holds the ROM's cross-validated errors, sizes and timings (and
-        ``multi_fidelity``: the correction's cross-validation).
+        ``multi_fidelity``: ``n_pairs`` over all levels and ``levels``, each level's
+        cross-validation).
     """
     from skcornea.tonometry.network import train_ensemble
 
@@ -292,10 +314,10 @@ def build_estimator(parameters, snapshots, positions_mm, times_ms, options=None,
     S = np.asarray(snapshots, dtype=float)
     n_frames = len(times_ms)
     shapes = S / np.linalg.norm(S, axis=1)[:, None]
-    if pairs is not None:
-        P_pair, Sc_pair, Sf_pair = (np.atleast_2d(np.asarray(a, dtype=float)) for a in pairs)
-        if opts.pairs_in_basis:
-            shapes = np.vstack([shapes, Sf_pair / np.linalg.norm(Sf_pair, axis=1)[:, None]])
+    levels = _pair_levels(pairs)
+    if opts.pairs_in_basis:
+        shapes = np.vstack([shapes] + [Sf / np.linalg.norm(Sf, axis=1)[:, None]
+                                       for _, _, Sf in levels])
     basis = pod_basis(shapes, opts.pod_energy, opts.max_rank)
     table, best = [], None
     for degree in opts.rom_degrees:
@@ -316,38 +338,47 @@ def build_estimator(parameters, snapshots, positions_mm, times_ms, options=None,
     C = rom.encode(S)
     proj_err = rom.relative_error(P, S)[1]
     mf_info = None
-    if pairs is not None:
+    if levels:
         from skcornea.tonometry.multifidelity import corrected_rom, select_discrepancy
 
-        disc, mf_table, mf_res, uncorrected = select_discrepancy(
-            basis, P_pair, Sc_pair, Sf_pair, ranges, opts.discrepancy_degrees,
-            opts.discrepancy_ridges)
-        coarse_rom = rom
-        rom = corrected_rom(rom, disc)
-        noise = np.sqrt(noise ** 2 + mf_res.std(axis=0) ** 2)
-        # the corrected ROM on the fine pairs, each pair's discrepancy fitted without it
-        z_loo = (coarse_rom.representation(P_pair) + mf_res + encode(basis, Sf_pair)
-                 - encode(basis, Sc_pair))
-        rom_fine_err = (np.linalg.norm(decode(basis, z_loo) - Sf_pair, axis=1)
-                        / np.linalg.norm(Sf_pair, axis=1))
-        C = np.vstack([C + disc(P), rom.encode(Sf_pair)])
-        proj_err = np.concatenate([proj_err, rom.relative_error(P_pair, Sf_pair)[1]])
-        chosen = next(r for r in mf_table if r["degree"] == disc.degree
-                      and r["ridge"] == disc.ridge)
-        mf_info = {"n_pairs": int(len(P_pair)), "discrepancy_degree": disc.degree,
-                   "discrepancy_ridge": disc.ridge, "cv_table": mf_table,
-                   "pairs_uncorrected_relative_error_mean": float(uncorrected.mean()),
-                   "pairs_loo_corrected_relative_error_mean":
-                       chosen["loo_relative_error_mean"],
-                   "coarse_rom_on_fine_pairs_relative_error_median": float(np.median(
-                       coarse_rom.relative_error(P_pair, Sf_pair)[0])),
-                   "corrected_rom_on_fine_pairs_loo_relative_error_median":
-                       float(np.median(rom_fine_err)),
-                   "discrepancy_loo_std": mf_res.std(axis=0).tolist()}
-        say(f"multi-fidelity: {len(P_pair)} pairs, discrepancy degree {disc.degree}, ridge"
-            f" {disc.ridge:g} (leave-one-out); coarse vs fine sequences"
-            f" {uncorrected.mean():.4f} -> corrected {chosen['loo_relative_error_mean']:.4f}"
-            " (mean relative error)")
+        discs, mf_levels = [], []
+        for k, (P_pair, Sc_pair, Sf_pair) in enumerate(levels):
+            disc, mf_table, mf_res, uncorrected = select_discrepancy(
+                basis, P_pair, Sc_pair, Sf_pair, ranges, opts.discrepancy_degrees,
+                opts.discrepancy_ridges)
+            lower_rom = rom
+            rom = corrected_rom(rom, disc)
+            noise = np.sqrt(noise ** 2 + mf_res.std(axis=0) ** 2)
+            # the ROM corrected up to this level on its fine pairs, this level's discrepancy
+            # of each pair fitted without it
+            z_loo = (lower_rom.representation(P_pair) + mf_res + encode(basis, Sf_pair)
+                     - encode(basis, Sc_pair))
+            rom_fine_err = (np.linalg.norm(decode(basis, z_loo) - Sf_pair, axis=1)
+                            / np.linalg.norm(Sf_pair, axis=1))
+            chosen = next(r for r in mf_table if r["degree"] == disc.degree
+                          and r["ridge"] == disc.ridge)
+            discs.append(disc)
+            mf_levels.append({
+                "n_pairs": int(len(P_pair)), "discrepancy_degree": disc.degree,
+                "discrepancy_ridge": disc.ridge, "cv_table": mf_table,
+                "pairs_uncorrected_relative_error_mean": float(uncorrected.mean()),
+                "pairs_loo_corrected_relative_error_mean": chosen["loo_relative_error_mean"],
+                "lower_rom_on_fine_pairs_relative_error_median": float(np.median(
+                    lower_rom.relative_error(P_pair, Sf_pair)[0])),
+                "corrected_rom_on_fine_pairs_loo_relative_error_median":
+                    float(np.median(rom_fine_err)),
+                "discrepancy_loo_std": mf_res.std(axis=0).tolist()})
+            say(f"multi-fidelity level {k + 1}: {len(P_pair)} pairs, discrepancy degree"
+                f" {disc.degree}, ridge {disc.ridge:g} (leave-one-out); coarse vs fine"
+                f" sequences {uncorrected.mean():.4f} -> corrected"
+                f" {chosen['loo_relative_error_mean']:.4f} (mean relative error)")
+        # every z carried to the finest mesh by the corrections above its own level
+        C = np.vstack([C + sum(d(P) for d in discs)]
+                      + [rom.encode(Sf) + sum(d(Pk) for d in discs[k + 1:])
+                         for k, (Pk, _, Sf) in enumerate(levels)])
+        proj_err = np.concatenate([proj_err] + [rom.relative_error(Pk, Sf)[1]
+                                                for Pk, _, Sf in levels])
+        mf_info = {"n_pairs": int(sum(len(Pk) for Pk, _, _ in levels)), "levels": mf_levels}
 
     def rom_samples(n, seed):
         p = latin_hypercube(n, ranges, seed)
@@ -395,13 +426,45 @@ def build_estimator(parameters, snapshots, positions_mm, times_ms, options=None,
                    rom_weights=rom.weights)
 
 
-def geometry_of(topography):
-    """(Km [D], CCT [um], Rp/Ra) of a :class:`skcornea.eye.SummaryTopography`."""
+class KeratometryInput(Enum):
+    """Which anterior power (and radius) of a toric cornea the estimator's geometry input
+    takes; the training eyes are rotationally symmetric, where the two agree
+    (``validation/airpuff-cylinder``)."""
+
+    IMAGED_MERIDIAN = "imaged_meridian"
+    """The power of the meridian the Corvis images, :data:`CORVIS_MERIDIAN_DEG`
+    (:meth:`skcornea.eye.Keratometry.meridian_power_d`), and the posterior radius over that
+    meridian's anterior radius."""
+    MEAN = "mean"
+    """Km = (K1 + K2) / 2 and the posterior radius over 337.5 / Km."""
+
+
+CORVIS_MERIDIAN_DEG = 0.0
+"""The meridian the Corvis ST's Scheimpflug camera images: horizontal [deg]."""
+
+
+def geometry_of(topography, keratometry=KeratometryInput.MEAN):
+    r"""(K [D], CCT [um], Rp/Ra) of a :class:`skcornea.eye.SummaryTopography`: the estimator's
+    geometry inputs.
+
+    Parameters
+    ----------
+    topography : skcornea.eye.SummaryTopography
+    keratometry : KeratometryInput or str
+        ``"mean"`` (default): Km and the posterior apical radius over 337.5 / Km;
+        ``"imaged_meridian"``: the anterior power of the horizontal meridian,
+        :math:`K(0) = K_1 + (K_2 - K_1)\sin^2(0 - \alpha_{flat})`, and the posterior radius
+        over 337.5 / K(0).  On two eyes the latter removes most of the bias a cylinder causes
+        in k2 but not that in C10 (``docs/tonometry.rst``, "A cylinder the training eyes
+        lack"), so it is not the default.
+    """
     from skcornea import units
 
-    km = topography.keratometry.km_d
-    ra = units.power_d_to_radius_mm(km)
-    return km, topography.cct_um, topography.posterior_flat_radius_mm_resolved / ra
+    choice = KeratometryInput(keratometry)
+    k = topography.keratometry
+    power = k.km_d if choice is KeratometryInput.MEAN else k.meridian_power_d(CORVIS_MERIDIAN_DEG)
+    ra = units.power_d_to_radius_mm(power)
+    return power, topography.cct_um, topography.posterior_flat_radius_mm_resolved / ra
 
 
 def estimate_from_deformation(deformation_mm, times_ms, km_d, cct_um, posterior_ratio,

@@ -5,7 +5,7 @@ r"""Workflows of the material estimator: train it, benchmark it, apply it to a C
   coarse/fine sets (:data:`PAIR_SET_FILES`), reproducible from the seed of
   :class:`~skcornea.tonometry.estimator.EstimatorOptions`; ``skcornea tonometry train``.
 - :func:`benchmark_material`: on independent simulated test sets (default
-  :data:`FINE_TEST_SET_FILES`, other Latin-hypercube seeds on the fine mesh, used neither for
+  :data:`FINER_TEST_SET_FILES`, other Latin-hypercube seeds on the finest mesh, used neither for
   the ROM nor for the network): the ROM's held-out sequence error, the MAPE of C10, k1, k2
   (targets of issue 8: 8 %, 30 %, 25 %), the inference time per eye; ``skcornea bench
   material``.
@@ -29,7 +29,9 @@ from skcornea.tonometry.simset import (MATERIAL_NAMES, PARAMETER_NAMES, concat_c
 from skcornea.tonometry.wiop import ExtrapolationWarning
 
 __all__ = ["TRAIN_SET_FILE", "TEST_SET_FILE", "MESH_CHECK_FILES", "PAIR_SET_FILES",
-           "FINE_TEST_SET_FILE", "FINE_TEST_SET_FILES", "FINER_TEST_SET_FILE", "load_pairs",
+           "FINE_TEST_SET_FILE", "FINE_TEST_SET_FILES", "FINER_TEST_SET_FILE",
+           "FINER_TEST_SET_FILES", "load_pairs",
+           "CYLINDER_TOLERANCE_D",
            "train_material_estimator",
            "benchmark_material", "estimate_material", "mape"]
 
@@ -46,22 +48,29 @@ mesh (``--element-size 1.0 --divisions 2``): ``skcornea bench material --test-se
 shows the parameter error the training mesh causes; the first pair of :data:`PAIR_SET_FILES`."""
 PAIR_SET_FILES = (MESH_CHECK_FILES,
                   (_DATA / "airpuff_set_pairs4_coarse.npz", _DATA / "airpuff_set_pairs4_fine.npz"),
-                  (_DATA / "airpuff_set_pairs6_coarse.npz", _DATA / "airpuff_set_pairs6_fine.npz"))
-"""The paired sets of the shipped multi-fidelity estimator: ``--n 12 --seed 3``, ``--n 16
---seed 4`` and ``--n 16 --seed 6``, each on the training mesh and on the 1.0 mm / 2-layer
-mesh (44 pairs)."""
+                  (_DATA / "airpuff_set_pairs6_coarse.npz", _DATA / "airpuff_set_pairs6_fine.npz"),
+                  (MESH_CHECK_FILES[1], _DATA / "airpuff_set_pairs3_fine07.npz"),
+                  (_DATA / "airpuff_set_pairs4_fine.npz", _DATA / "airpuff_set_pairs4_fine07.npz"),
+                  (_DATA / "airpuff_set_pairs6_fine.npz", _DATA / "airpuff_set_pairs6_fine07.npz"))
+"""The paired sets of the shipped multi-fidelity estimator, two levels
+(:func:`load_pairs`): ``--n 12 --seed 3``, ``--n 16 --seed 4`` and ``--n 16 --seed 6`` on the
+training mesh and on the 1.0 mm / 2-layer mesh (44 pairs), and the same designs on the
+1.0 mm / 2-layer and the 0.7 mm / 2-layer mesh."""
 FINE_TEST_SET_FILE = _DATA / "airpuff_set_test_fine.npz"
-"""The independent test set at the fine level (``--n 20 --seed 5 --element-size 1.0
---divisions 2``; used for nothing else): the first of :data:`FINE_TEST_SET_FILES`."""
+"""The independent test set on the 1.0 mm / 2-layer mesh (``--n 20 --seed 5 --element-size
+1.0 --divisions 2``; used for nothing else): the first of :data:`FINE_TEST_SET_FILES`."""
 FINE_TEST_SET_FILES = (FINE_TEST_SET_FILE, _DATA / "airpuff_set_test_fine_s7.npz",
                        _DATA / "airpuff_set_test_fine_s8.npz")
-"""The pooled independent fine-level test sets, the default of ``skcornea bench material``:
-:data:`FINE_TEST_SET_FILE` and ``--n 20 --seed 7`` and ``--n 10 --seed 8`` on the same mesh
-(50 simulations; the two later ones simulated after the estimator was fixed, to narrow the
-MAPE's standard error, and used for nothing else)."""
+"""The pooled independent test sets on the 1.0 mm / 2-layer mesh: :data:`FINE_TEST_SET_FILE`
+and ``--n 20 --seed 7`` and ``--n 10 --seed 8`` (50 simulations)."""
 FINER_TEST_SET_FILE = _DATA / "airpuff_set_test_fine07.npz"
-"""The first 8 samples of the same design on the 0.7 mm / 2-layer mesh (``--element-size 0.7
---divisions 2 --chunk 8``): the bias the 1.0 mm fine level leaves."""
+"""The same seed-5 design on the 0.7 mm / 2-layer mesh (``--element-size 0.7 --divisions
+2``), the first of :data:`FINER_TEST_SET_FILES`."""
+FINER_TEST_SET_FILES = (FINER_TEST_SET_FILE, _DATA / "airpuff_set_test_fine07_s7.npz",
+                        _DATA / "airpuff_set_test_fine07_s8.npz")
+"""The pooled independent test sets on the 0.7 mm / 2-layer mesh, the finest level of the
+shipped estimator and the default of ``skcornea bench material``: the designs of
+:data:`FINE_TEST_SET_FILES` (50 simulations; used for nothing else)."""
 
 
 def mape(estimate, truth):
@@ -71,41 +80,59 @@ def mape(estimate, truth):
 
 
 def load_pairs(pairs):
-    """Paired coarse/fine sets as (parameters, coarse snapshots, fine snapshots).
+    """Paired coarse/fine sets as correction levels (parameters, coarse snapshots, fine
+    snapshots), chained from the coarsest mesh up.
 
     Parameters
     ----------
     pairs : sequence of (coarse, fine)
         Compact set files or set folders; each pair holds the same design (seed, n) simulated
-        on two meshes, and every pair's coarse mesh must be the same, as every fine one.
+        on two meshes.  The pairs of one (coarse mesh, fine mesh) combination form one level;
+        the levels must form a chain, each level's coarse mesh the previous one's fine mesh
+        (e.g. 1.5:1 -> 1.0:2 and 1.0:2 -> 0.7:2).
 
     Returns
     -------
-    tuple of ndarray
-        The finished samples present in both sets of a pair, all pairs stacked; and the two
-        meshes' options (dict, dict).
+    levels : list of tuple of ndarray
+        Per level, coarse to fine: the finished samples present in both sets of each of its
+        pairs, stacked.
+    meshes : list of dict
+        The meshes' options, the coarsest first (one more than the levels).
     """
-    P, Sc, Sf, meshes = [], [], [], set()
+    by_meshes = {}
     for coarse_path, fine_path in pairs:
         c, f = load_compact_set(coarse_path), load_compact_set(fine_path)
         if (c.meta["seed"], c.meta["n"]) != (f.meta["seed"], f.meta["n"]):
             raise ValueError(f"pair {coarse_path}, {fine_path}: designs differ (seed, n ="
                              f" {c.meta['seed']}, {c.meta['n']} vs {f.meta['seed']},"
                              f" {f.meta['n']})")
-        meshes.add((json.dumps(c.meta["options"], sort_keys=True),
-                    json.dumps(f.meta["options"], sort_keys=True)))
+        if c.meta["options"] == f.meta["options"]:
+            raise ValueError(f"pair {coarse_path}, {fine_path}: coarse and fine sets have the"
+                             f" same mesh ({c.meta['options']})")
+        key = (json.dumps(c.meta["options"], sort_keys=True),
+               json.dumps(f.meta["options"], sort_keys=True))
         both = np.intersect1d(c.indices, f.indices)
         ic = np.searchsorted(c.indices, both)
         jf = np.searchsorted(f.indices, both)
-        P.append(c.parameters[ic])
-        Sc.append(c.snapshots[ic])
-        Sf.append(f.snapshots[jf])
-    if len(meshes) != 1:
-        raise ValueError(f"pairs: the coarse and fine meshes differ between pairs ({meshes})")
-    coarse_mesh, fine_mesh = (json.loads(m) for m in meshes.pop())
-    if coarse_mesh == fine_mesh:
-        raise ValueError(f"pairs: coarse and fine sets have the same mesh ({coarse_mesh})")
-    return (np.vstack(P), np.vstack(Sc), np.vstack(Sf)), (coarse_mesh, fine_mesh)
+        by_meshes.setdefault(key, []).append(
+            (c.parameters[ic], c.snapshots[ic], f.snapshots[jf]))
+    fines = {fine for _, fine in by_meshes}
+    starts = [k for k in by_meshes if k[0] not in fines]
+    coarses = [coarse for coarse, _ in by_meshes]
+    if len(starts) != 1 or len(set(coarses)) != len(coarses):
+        raise ValueError("pairs: the meshes do not form one chain coarse -> fine (each coarse"
+                         " mesh once, each later level's coarse mesh the previous fine mesh):"
+                         f" {sorted(by_meshes)}")
+    chain, key = [], starts[0]
+    while key is not None and key not in chain:
+        chain.append(key)
+        key = next((k for k in by_meshes if k[0] == key[1]), None)
+    if key is not None or len(chain) != len(by_meshes):
+        raise ValueError("pairs: the meshes do not form one chain coarse -> fine:"
+                         f" {sorted(by_meshes)}")
+    levels = [tuple(np.vstack(a) for a in zip(*by_meshes[k])) for k in chain]
+    meshes = [json.loads(chain[0][0])] + [json.loads(k[1]) for k in chain]
+    return levels, meshes
 
 
 def train_material_estimator(train_set=None, out=None, options=None, progress=None,
@@ -122,8 +149,9 @@ def train_material_estimator(train_set=None, out=None, options=None, progress=No
     progress : callable, optional
         ``progress(message)``.
     pairs : sequence of (coarse, fine), optional
-        Paired sets (:func:`load_pairs`) whose coarse mesh is the training set's: the ROM is
-        corrected to the fine mesh (multi-fidelity, :mod:`~skcornea.tonometry.multifidelity`).
+        Paired sets (:func:`load_pairs`) whose coarsest mesh is the training set's: the ROM is
+        corrected to the finest mesh, level by level (multi-fidelity,
+        :mod:`~skcornea.tonometry.multifidelity`).
 
     Returns
     -------
@@ -132,9 +160,9 @@ def train_material_estimator(train_set=None, out=None, options=None, progress=No
     s = load_compact_set(train_set or TRAIN_SET_FILE)
     pair_arrays = None
     if pairs:
-        pair_arrays, (coarse_mesh, fine_mesh) = load_pairs(pairs)
-        if coarse_mesh != s.meta["options"]:
-            raise ValueError(f"pairs: their coarse mesh {coarse_mesh} is not the training"
+        pair_arrays, meshes = load_pairs(pairs)
+        if meshes[0] != s.meta["options"]:
+            raise ValueError(f"pairs: their coarsest mesh {meshes[0]} is not the training"
                              f" set's {s.meta['options']}")
     est = build_estimator(s.parameters, s.snapshots, s.positions_mm, s.times_ms, options,
                           progress=progress, pairs=pair_arrays)
@@ -142,8 +170,11 @@ def train_material_estimator(train_set=None, out=None, options=None, progress=No
         from dataclasses import replace
 
         info = dict(est.info)
-        info["multi_fidelity"] = dict(info["multi_fidelity"], fine_mesh=fine_mesh,
-                                      pair_sets=[[str(c), str(f)] for c, f in pairs])
+        mf = dict(info["multi_fidelity"], meshes=meshes, fine_mesh=meshes[-1],
+                  pair_sets=[[str(c), str(f)] for c, f in pairs])
+        mf["levels"] = [dict(level, coarse_mesh=m0, fine_mesh=m1) for level, m0, m1 in
+                        zip(mf["levels"], meshes[:-1], meshes[1:])]
+        info["multi_fidelity"] = mf
         est = replace(est, info=info)
     if out:
         Path(out).parent.mkdir(parents=True, exist_ok=True)
@@ -169,8 +200,9 @@ def benchmark_material(estimator=None, train_set=None, test_set=None, retrain=Fa
         Default: the shipped training set.
     test_set : str, Path or sequence of them, optional
         Compact test sets, pooled (:func:`~skcornea.tonometry.simset.concat_compact_sets`);
-        default the shipped fine-level ones, :data:`FINE_TEST_SET_FILES`
-        (:data:`TEST_SET_FILE` is the training mesh's).
+        default the shipped ones on the finest level, :data:`FINER_TEST_SET_FILES`
+        (:data:`FINE_TEST_SET_FILES` are the 1.0 mm level's, :data:`TEST_SET_FILE` the
+        training mesh's).
     retrain : bool
         Rebuild the estimator from ``train_set`` (and ``pairs``) first (and time it).
     stream : file-like, optional
@@ -185,7 +217,7 @@ def benchmark_material(estimator=None, train_set=None, test_set=None, retrain=Fa
     """
     train = load_compact_set(train_set or TRAIN_SET_FILE)
     if test_set is None:
-        test_set = FINE_TEST_SET_FILES
+        test_set = FINER_TEST_SET_FILES
     test = concat_compact_sets(load_compact_set(p) for p in (
         [test_set] if isinstance(test_set, (str, Path)) else test_set))
     if retrain:
@@ -277,8 +309,19 @@ def benchmark_material(estimator=None, train_set=None, test_set=None, retrain=Fa
     return out
 
 
+CYLINDER_TOLERANCE_D = 2.0
+"""Anterior cylinder [D] above which :func:`estimate_material` warns that it extrapolates.
+The training eyes are rotationally symmetric; in ``validation/airpuff-cylinder`` (R13, R51;
+Km as input) a cylinder moves the shipped estimator's C10 by at most 1.5 % and k2 by at most
+5.6 % per dioptre, so up to 2 D both stay under half its RMS errors on the test sets (11.8 %,
+22.5 %): the rule is the largest such cylinder, rounded down to 0.25 D.  (The previous
+estimator, corrected to 1.0:2 only, moved k2 by up to 15 % per dioptre: the bias depends on
+the estimator.)"""
+
+
 def estimate_material(sequence, topography=None, iop_mmhg=None, estimator=None,
-                      allow_extrapolation=False):
+                      allow_extrapolation=False, keratometry="mean",
+                      cylinder_tolerance_d=CYLINDER_TOLERANCE_D):
     """Parameters of one eye from a Corvis sequence.
 
     Parameters
@@ -286,37 +329,63 @@ def estimate_material(sequence, topography=None, iop_mmhg=None, estimator=None,
     sequence : CorvisSequence
     topography : skcornea.eye.SummaryTopography or dict, optional
         A topography, or a dict with ``km_d``, ``cct_um`` and optionally
-        ``posterior_radius_mm`` (default: Dubbelman's ratio 0.81); default: the sequence's own.
+        ``posterior_radius_mm`` (default: Dubbelman's ratio 0.81 times 337.5 / Km),
+        ``cylinder_d`` (anterior K2 - K1 [D], default 0) and ``flat_axis_deg`` (default 0);
+        default: the sequence's own.
     iop_mmhg : float, optional
         Default: the sequence's ``iop_mmhg``, else wIOP from Eq. (1).
     estimator : MaterialEstimator, optional
     allow_extrapolation : bool
         Accept a time of maximum velocity outside Eq. (1)'s validity range (warned).
+    keratometry : {"mean", "imaged_meridian"}
+        The geometry input of a toric cornea
+        (:class:`~skcornea.tonometry.estimator.KeratometryInput`): Km (default) or the power
+        of the imaged horizontal meridian.
+    cylinder_tolerance_d : float
+        A larger anterior cylinder [D] is warned about (an
+        :class:`~skcornea.tonometry.wiop.ExtrapolationWarning`, and ``cylinder_d`` in
+        ``extrapolating``); default :data:`CYLINDER_TOLERANCE_D`.
 
     Returns
     -------
     dict
-        :func:`~skcornea.tonometry.estimator.estimate_from_deformation`'s result.
+        :func:`~skcornea.tonometry.estimator.estimate_from_deformation`'s result, its
+        ``geometry`` (whose ``km_d`` is the power the estimator was given) with the
+        topography's ``topography_km_d``, ``cylinder_d`` and ``flat_axis_deg`` and the
+        ``keratometry`` input used.
     """
-    from skcornea import units
-    from skcornea.eye import DEFAULT_POSTERIOR_TO_ANTERIOR_RADIUS_RATIO
-    from skcornea.tonometry.estimator import geometry_of
+    from skcornea.eye import Keratometry, SummaryTopography
+    from skcornea.tonometry.estimator import KeratometryInput, geometry_of
 
     est = estimator or load_estimator()
     topo = topography if topography is not None else sequence.topography
-    if hasattr(topo, "keratometry"):
-        km, cct, ratio = geometry_of(topo)
-    else:
+    if not hasattr(topo, "keratometry"):
         missing = [k for k in ("km_d", "cct_um") if k not in (topo or {})]
         if missing:
             raise ValueError(f"the topography lacks {', '.join(missing)} (give --eye or --km and"
                              " --cct, or a 'topography' block in the sequence file)")
-        km, cct = float(topo["km_d"]), float(topo["cct_um"])
-        rp = topo.get("posterior_radius_mm")
-        ratio = (DEFAULT_POSTERIOR_TO_ANTERIOR_RADIUS_RATIO if rp is None
-                 else float(rp) / units.power_d_to_radius_mm(km))
+        topo = SummaryTopography(
+            keratometry=Keratometry.from_km_cylinder(float(topo["km_d"]),
+                                                     float(topo.get("cylinder_d", 0.0)),
+                                                     float(topo.get("flat_axis_deg", 0.0))),
+            cct_um=float(topo["cct_um"]), posterior_radius_mm=topo.get("posterior_radius_mm"))
+    choice = KeratometryInput(keratometry)
+    k_d, cct, ratio = geometry_of(topo, choice)
     if iop_mmhg is None:
         iop_mmhg = sequence.iop_mmhg
     d = sequence.resampled(est.positions_mm)
-    return estimate_from_deformation(d, sequence.times_ms, km, cct, ratio, iop_mmhg, est,
-                                     allow_extrapolation)
+    out = estimate_from_deformation(d, sequence.times_ms, k_d, cct, ratio, iop_mmhg, est,
+                                    allow_extrapolation)
+    cyl = topo.keratometry.cylinder_d
+    if cyl > cylinder_tolerance_d:
+        out["extrapolating"].append("cylinder_d")
+        warnings.warn(f"cylinder_d = {cyl:.3g} D exceeds {cylinder_tolerance_d:g} D: the"
+                      " training eyes have no cylinder (per dioptre it moves C10 by up to"
+                      " 1.5 % and k2 by up to 5.6 %, validation/airpuff-cylinder):"
+                      " extrapolating",
+                      ExtrapolationWarning, stacklevel=2)
+    out["geometry"] |= {"keratometry": choice.value,
+                        "topography_km_d": float(topo.keratometry.km_d),
+                        "cylinder_d": float(topo.keratometry.cylinder_d),
+                        "flat_axis_deg": float(topo.keratometry.flat_axis_deg)}
+    return out
