@@ -532,3 +532,17 @@ def test_committed_cylinder_study_is_recomputed(tmp_path, capsys):
     assert len(r51) == 3 and any(
         abs(r["imaged_meridian"]["c10_kpa_change_percent"])
         >= abs(r["mean"]["c10_kpa_change_percent"]) for r in r51)
+
+
+def test_finest_check_sets_are_the_test_designs_one_level_finer():
+    """FINEST_CHECK_SET_FILES: the first 8 runs of the seed-5 and seed-7 0.7:2 test designs,
+    on 0.5:2 (same sampled variables), so that their estimates compare pairwise."""
+    from skcornea.tonometry.material import FINER_TEST_SET_FILES, FINEST_CHECK_SET_FILES
+
+    for fine05, fine07 in zip(FINEST_CHECK_SET_FILES, FINER_TEST_SET_FILES[:2]):
+        a, b = simset.load_compact_set(fine05), simset.load_compact_set(fine07)
+        assert a.meta["options"] == {"element_size_mm": 0.5, "divisions": 2, "substeps": 1}
+        assert (a.meta["seed"], a.meta["n"]) == (b.meta["seed"], b.meta["n"])
+        assert list(a.indices) == list(range(8))
+        assert np.array_equal(a.parameters, b.parameters[:8])
+        assert not np.allclose(a.snapshots, b.snapshots[:8], rtol=1e-3)

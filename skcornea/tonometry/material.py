@@ -30,7 +30,7 @@ from skcornea.tonometry.wiop import ExtrapolationWarning
 
 __all__ = ["TRAIN_SET_FILE", "TEST_SET_FILE", "MESH_CHECK_FILES", "PAIR_SET_FILES",
            "FINE_TEST_SET_FILE", "FINE_TEST_SET_FILES", "FINER_TEST_SET_FILE",
-           "FINER_TEST_SET_FILES", "load_pairs",
+           "FINER_TEST_SET_FILES", "FINEST_CHECK_SET_FILES", "load_pairs",
            "CYLINDER_TOLERANCE_D",
            "train_material_estimator",
            "benchmark_material", "estimate_material", "mape"]
@@ -71,6 +71,11 @@ FINER_TEST_SET_FILES = (FINER_TEST_SET_FILE, _DATA / "airpuff_set_test_fine07_s7
 """The pooled independent test sets on the 0.7 mm / 2-layer mesh, the finest level of the
 shipped estimator and the default of ``skcornea bench material``: the designs of
 :data:`FINE_TEST_SET_FILES` (50 simulations; used for nothing else)."""
+FINEST_CHECK_SET_FILES = (_DATA / "airpuff_set_test_fine05_s5.npz",
+                          _DATA / "airpuff_set_test_fine05_s7.npz")
+"""The first 8 runs of the seed-5 and seed-7 test designs on the 0.5 mm / 2-layer mesh, one
+level finer than the shipped estimator (``--element-size 0.5 --divisions 2 --chunk 8``): a
+check of the bias its finest level leaves (``docs/tonometry.rst``); used for nothing else."""
 
 
 def mape(estimate, truth):
