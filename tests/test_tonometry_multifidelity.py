@@ -208,6 +208,12 @@ def test_multi_fidelity_training_is_reproducible(toy_pair_estimators, tmp_path):
     back = load_estimator(multi.save(tmp_path / "mf.npz"))
     assert np.array_equal(back.rom_weights, multi.rom_weights)
     assert back.info["multi_fidelity"]["n_pairs"] == 12
+    # a chain of one level is the one-level estimator, bit for bit
+    listed = build_estimator(P, S, DEFAULT_POSITIONS_MM, T_MS, OPTS, pairs=[pairs])
+    assert np.array_equal(listed.rom_weights, multi.rom_weights)
+    for m1, m2 in zip(multi.network.members, listed.network.members):
+        for (W1, b1), (W2, b2) in zip(m1, m2):
+            assert np.array_equal(W1, W2) and np.array_equal(b1, b2)
 
 
 def test_load_pairs_checks_designs_and_meshes(tmp_path):

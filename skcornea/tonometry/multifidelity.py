@@ -30,6 +30,12 @@ Its error on a fine simulation is that of the coarse ROM plus that of :math:`\ha
 :func:`~skcornea.tonometry.estimator.build_estimator` adds the two cross-validated errors in
 quadrature as the noise of the ROM-generated training set.
 
+Levels chain: with pairs between meshes :math:`m_0 \to m_1` and :math:`m_1 \to m_2`,
+:func:`~skcornea.tonometry.estimator.build_estimator` applies :func:`corrected_rom` once per
+level, :math:`\hat z_{m_2} = \hat z_{m_0} + \hat\delta_{01} + \hat\delta_{12}` (the recursive
+form of the model, Le Gratiet & Garnier, Int J Uncertain Quantif 4, 2014, 365-386, with unit
+scale factors), each discrepancy selected on its own level's pairs.
+
 The basis must represent the fine sequences as well as the coarse ones: the fine shapes have a
 part outside the POD modes of the coarse set alone (projection error ~1 % against ~0.1 %), so
 :func:`~skcornea.tonometry.estimator.build_estimator` takes the POD of the coarse training
