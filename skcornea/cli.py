@@ -745,8 +745,8 @@ def build_parser():
                     " object per estimator)")
     mt.add_argument("--train-set", help="compact training set (default: the shipped one)")
     mt.add_argument("--test-set", action="append",
-                    help="compact test set (repeatable: pooled; default: the shipped"
-                    " fine-level ones, 1.0 mm / 2 layers, 50 simulations)")
+                    help="compact test set (repeatable: pooled; default: the shipped ones on"
+                    " the estimator's finest level, 0.7 mm / 2 layers, 50 simulations)")
     mt.add_argument("--retrain", action="store_true", help="rebuild the estimator first")
     mt.add_argument("--pairs", nargs=2, action="append", metavar=("COARSE", "FINE"),
                     help="with --retrain: paired sets of the multi-fidelity correction"

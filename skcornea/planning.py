@@ -220,7 +220,7 @@ class UncertaintySDs:
     The cohort eyes have no Corvis sequence in the package, so the tonometry estimator's
     ensemble spread is not available per eye.  Two sources:
     :meth:`from_estimator` (the default of :func:`km_uncertainty`): the shipped tonometry
-    estimator's RMS relative errors on its independent fine-level test set; or the
+    estimator's RMS relative errors on its independent test sets on its finest level; or the
     constructor's defaults, the paper's.
 
     Attributes
@@ -259,7 +259,7 @@ class UncertaintySDs:
         ----------
         benchmark : dict, optional
             A result of :func:`~skcornea.tonometry.material.benchmark_material` (default: run
-            it on the shipped estimator and its fine-level test set, ~1 s).
+            it on the shipped estimator and its default test sets, ~1 s).
         iop_mmhg : float
         """
         if benchmark is None:

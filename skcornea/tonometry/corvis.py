@@ -22,9 +22,10 @@ JSON
 CSV
 ---
 Optional metadata lines ``# key = value`` (``iop_mmhg``, ``km_d``, ``cct_um``,
-``posterior_radius_mm``, ``cylinder_d``, ``flat_axis_deg``), then a header ``time_ms,<x_1>,<x_2>,...`` whose cells after the
-first are the positions [mm], then one row per frame: its time [ms] and the deformations [mm].
-The frame rate is the inverse of the (uniform) time step.
+``posterior_radius_mm``, ``cylinder_d``, ``flat_axis_deg``), then a header
+``time_ms,<x_1>,<x_2>,...`` whose cells after the first are the positions [mm], then one row
+per frame: its time [ms] and the deformations [mm].  The frame rate is the inverse of the
+(uniform) time step.
 
 Checks (:func:`read_sequence`): exactly :data:`~skcornea.tonometry.airpuff.CORVIS_FRAMES`
 frames, a frame rate within 0.5 % of 4330 frames/s, uniform times, increasing positions,

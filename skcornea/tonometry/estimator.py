@@ -342,7 +342,7 @@ def build_estimator(parameters, snapshots, positions_mm, times_ms, options=None,
     if levels:
         from skcornea.tonometry.multifidelity import corrected_rom, select_discrepancy
 
-        discs, mf_levels = [], []
+        discs, mf_levels, fine_z = [], [], []
         for k, (P_pair, Sc_pair, Sf_pair) in enumerate(levels):
             disc, mf_table, mf_res, uncorrected = select_discrepancy(
                 basis, P_pair, Sc_pair, Sf_pair, ranges, opts.discrepancy_degrees,
@@ -350,10 +350,11 @@ def build_estimator(parameters, snapshots, positions_mm, times_ms, options=None,
             lower_rom = rom
             rom = corrected_rom(rom, disc)
             noise = np.sqrt(noise ** 2 + mf_res.std(axis=0) ** 2)
+            zc, zf = encode(basis, Sc_pair), encode(basis, Sf_pair)
+            fine_z.append(zf)
             # the ROM corrected up to this level on its fine pairs, this level's discrepancy
             # of each pair fitted without it
-            z_loo = (lower_rom.representation(P_pair) + mf_res + encode(basis, Sf_pair)
-                     - encode(basis, Sc_pair))
+            z_loo = lower_rom.representation(P_pair) + mf_res + zf - zc
             rom_fine_err = (np.linalg.norm(decode(basis, z_loo) - Sf_pair, axis=1)
                             / np.linalg.norm(Sf_pair, axis=1))
             chosen = next(r for r in mf_table if r["degree"] == disc.degree
@@ -375,8 +376,8 @@ def build_estimator(parameters, snapshots, positions_mm, times_ms, options=None,
                 f" {chosen['loo_relative_error_mean']:.4f} (mean relative error)")
         # every z carried to the finest mesh by the corrections above its own level
         C = np.vstack([C + sum(d(P) for d in discs)]
-                      + [rom.encode(Sf) + sum(d(Pk) for d in discs[k + 1:])
-                         for k, (Pk, _, Sf) in enumerate(levels)])
+                      + [zf + sum(d(Pk) for d in discs[k + 1:])
+                         for k, ((Pk, _, _), zf) in enumerate(zip(levels, fine_z))])
         proj_err = np.concatenate([proj_err] + [rom.relative_error(Pk, Sf)[1]
                                                 for Pk, _, Sf in levels])
         mf_info = {"n_pairs": int(sum(len(Pk) for Pk, _, _ in levels)), "levels": mf_levels}

@@ -84,6 +84,11 @@ def mape(estimate, truth):
     return 100.0 * np.mean(np.abs(e - t) / np.abs(t), axis=0)
 
 
+def _per_parameter(values, digits=2):
+    """{C10, k1, k2 name: value rounded} of three per-parameter figures."""
+    return {n: round(float(v), digits) for n, v in zip(MATERIAL_NAMES, values)}
+
+
 def load_pairs(pairs):
     """Paired coarse/fine sets as correction levels (parameters, coarse snapshots, fine
     snapshots), chained from the coarsest mesh up.
@@ -290,20 +295,16 @@ def benchmark_material(estimator=None, train_set=None, test_set=None, retrain=Fa
                    "held_out_relative_error_median": round(float(np.median(rom_err)), 5),
                    "held_out_relative_error_max": round(float(rom_err.max()), 5),
                    "projection_error_median": round(float(np.median(proj_err)), 5)},
-           "mape_percent": {n: round(float(v), 2) for n, v in zip(MATERIAL_NAMES, err)},
-           "rms_relative_error_percent": {n: round(float(v), 2) for n, v in zip(
-               MATERIAL_NAMES, 100 * np.sqrt(np.mean(rel ** 2, axis=0)))},
-           "mape_standard_error_percent": {n: round(float(v), 2) for n, v in zip(
-               MATERIAL_NAMES, 100 * np.std(np.abs(rel), axis=0, ddof=1)
-               / np.sqrt(len(truth)))},
+           "mape_percent": _per_parameter(err),
+           "rms_relative_error_percent": _per_parameter(
+               100 * np.sqrt(np.mean(rel ** 2, axis=0))),
+           "mape_standard_error_percent": _per_parameter(
+               100 * np.std(np.abs(rel), axis=0, ddof=1) / np.sqrt(len(truth))),
            "targets_percent": targets,
            "met": {n: bool(v <= targets[n]) for n, v in zip(MATERIAL_NAMES, err)},
-           "mape_percent_range_centre_baseline": {n: round(float(v), 2)
-                                                  for n, v in zip(MATERIAL_NAMES, err_prior)},
-           "mape_percent_on_rom_sequences": {n: round(float(v), 2)
-                                             for n, v in zip(MATERIAL_NAMES, err_rom_inputs)},
-           "within_2_std_fraction": {n: round(float(v), 3)
-                                     for n, v in zip(MATERIAL_NAMES, inside.mean(axis=0))},
+           "mape_percent_range_centre_baseline": _per_parameter(err_prior),
+           "mape_percent_on_rom_sequences": _per_parameter(err_rom_inputs),
+           "within_2_std_fraction": _per_parameter(inside.mean(axis=0), 3),
            "extrapolation_flags_on_test_set": flagged,
            "inference_ms_per_eye": round(1e3 * t_inf, 3),
            "training_seconds": est.info.get("training_seconds"),

@@ -40,10 +40,8 @@ def variant_eye(eye_id, cyl_d, axis_deg):
     eye = load_eye(eye_id)
     if cyl_d is None:
         return eye
-    k = eye.topography.keratometry
-    km = 0.5 * (k.k1_d + k.k2_d)
-    topo = replace(eye.topography, keratometry=Keratometry(km - cyl_d / 2, km + cyl_d / 2,
-                                                           axis_deg))
+    topo = replace(eye.topography, keratometry=Keratometry.from_km_cylinder(
+        eye.topography.keratometry.km_d, cyl_d, axis_deg))
     return replace(eye, topography=topo)
 
 
