@@ -26,7 +26,7 @@ or into ``--json FILE``::
                           [--workers N] [--json FILE]
     skcornea alpins cohort [COHORT_DIR] [--convention correction|appendix|both] [--json FILE]
     skcornea tonometry simulate-set --out DIR --n N [--chunk K] [--seed S]
-    skcornea tonometry train [--set FILE] [--out FILE] [--pairs COARSE FINE ... | --single-fidelity]
+    skcornea tonometry train [--set FILE ...] [--out FILE] [--pairs COARSE FINE ... | --single-fidelity]
     skcornea material estimate SEQUENCE [--eye R13 | --km D --cct UM [--cylinder C --axis A]]
                                [--iop P]
     skcornea bench material [--test-set FILE ...] [--estimator FILE ...]
@@ -618,9 +618,10 @@ def _add_material_parser(sub):
     e.add_argument("--cylinder", type=float,
                    help="anterior keratometric cylinder K2 - K1 [D] (default 0)")
     e.add_argument("--axis", type=float, help="flat axis of the cylinder [deg] (default 0)")
-    e.add_argument("--keratometry", choices=["mean", "imaged_meridian"], default="mean",
-                   help="geometry input of a toric cornea: Km (default) or the power of the"
-                   " horizontal meridian the Corvis images (docs/tonometry.rst)")
+    e.add_argument("--keratometry", choices=["imaged_meridian", "mean"],
+                   help="geometry input of a toric cornea: the power of the horizontal"
+                   " meridian the Corvis images (the default, DEFAULT_KERATOMETRY) or Km"
+                   " (docs/tonometry.rst)")
     e.add_argument("--iop", type=float, help="IOP [mmHg] (default: the file's, else wIOP)")
     e.add_argument("--allow-extrapolation", action="store_true",
                    help="accept a time of max velocity outside Eq. (1)'s range (warned)")
@@ -654,8 +655,9 @@ def _add_tonometry_parser(sub):
                          description="POD and polynomial ROM of the simulation set, a"
                          " ROM-generated training set, and the torch MLP ensemble; writes the"
                          " estimator file (default: the shipped one).")
-    tr.add_argument("--set", help="compact set file or set folder (default: the shipped"
-                    " training set)")
+    tr.add_argument("--set", action="append",
+                    help="compact set file or set folder on the training mesh (repeatable:"
+                    " pooled; default: the shipped training sets)")
     tr.add_argument("--out", help="estimator file to write (default: the shipped one)")
     tr.add_argument("--seed", type=int, default=0, help="seed (default 0, the shipped one)")
     tr.add_argument("--pairs", nargs=2, action="append", metavar=("COARSE", "FINE"),
@@ -743,7 +745,8 @@ def build_parser():
     mt.add_argument("--estimator", action="append",
                     help="estimator file (default: the shipped one; repeatable: one JSON"
                     " object per estimator)")
-    mt.add_argument("--train-set", help="compact training set (default: the shipped one)")
+    mt.add_argument("--train-set", action="append",
+                    help="compact training set (repeatable: pooled; default: the shipped ones)")
     mt.add_argument("--test-set", action="append",
                     help="compact test set (repeatable: pooled; default: the shipped ones on"
                     " the estimator's finest level, 0.7 mm / 2 layers, 50 simulations)")

@@ -307,12 +307,13 @@ def test_geometry_input_of_a_toric_cornea(toy_estimator):
     topo = SummaryTopography(Keratometry(42.5, 45.5, 30.0), 540.0, posterior_radius_mm=6.4)
     k0 = 42.5 + 3.0 * np.sin(np.radians(30.0)) ** 2  # 43.25 D along 0-180 deg
     assert geometry_of(topo, "imaged_meridian") == pytest.approx((k0, 540.0, 6.4 / (337.5 / k0)))
-    assert geometry_of(topo) == pytest.approx((44.0, 540.0, 6.4 / (337.5 / 44.0)))
+    assert geometry_of(topo, "mean") == pytest.approx((44.0, 540.0, 6.4 / (337.5 / 44.0)))
+    assert geometry_of(topo) == geometry_of(topo, "imaged_meridian")  # the default
     with pytest.raises(ValueError, match="'steepest' is not a valid KeratometryInput"):
         geometry_of(topo, "steepest")
     p = latin_hypercube(1, seed=13)[0]
     seq = CorvisSequence(T_MS, DEFAULT_POSITIONS_MM, _world(p[None])[0], p[3], {}, "")
-    with pytest.warns(ExtrapolationWarning, match="cylinder_d = 3 D exceeds 2 D"):
+    with pytest.warns(ExtrapolationWarning, match="cylinder_d = 3 D exceeds 0.75 D"):
         a = estimate_material(seq, topo, estimator=toy_estimator, keratometry="imaged_meridian")
     with pytest.warns(ExtrapolationWarning, match="cylinder_d = 3 D"):
         b = estimate_material(seq, {"km_d": 44.0, "cct_um": 540.0, "posterior_radius_mm": 6.4,
@@ -409,14 +410,19 @@ def test_shipped_estimator_on_the_shipped_example(capsys):
     with pytest.warns(ExtrapolationWarning, match="cct_um = 400"):
         main(["material", "estimate", str(EXAMPLE_SEQUENCE_FILE), "--km", "44", "--cct", "400"])
     capsys.readouterr()
-    # a cylinder from the command line: warned above 2 D; the imaged meridian on request
-    with pytest.warns(ExtrapolationWarning, match="cylinder_d = 2.5 D exceeds 2 D"):
+    # a cylinder from the command line: the imaged meridian by default, warned above 0.75 D;
+    # Km on request, warned above 0 D
+    with pytest.warns(ExtrapolationWarning, match="cylinder_d = 2.5 D exceeds 0.75 D"):
         main(["material", "estimate", str(EXAMPLE_SEQUENCE_FILE), "--km", "43.8", "--cct",
-              "565", "--cylinder", "2.5", "--axis", "0", "--keratometry", "imaged_meridian"])
+              "565", "--cylinder", "2.5", "--axis", "0"])
     toric = json.loads(capsys.readouterr().out)
     assert toric["extrapolating"] == ["cylinder_d"]
     assert toric["geometry"]["km_d"] == pytest.approx(42.55)  # K1 along the flat horizontal
     assert toric["geometry"]["keratometry"] == "imaged_meridian"
+    with pytest.warns(ExtrapolationWarning, match="cylinder_d = 0.5 D exceeds 0 D.*'mean'"):
+        main(["material", "estimate", str(EXAMPLE_SEQUENCE_FILE), "--km", "43.8", "--cct",
+              "565", "--cylinder", "0.5", "--keratometry", "mean"])
+    assert json.loads(capsys.readouterr().out)["geometry"]["km_d"] == pytest.approx(43.8)
 
 
 def test_benchmark_on_the_shipped_sets():
@@ -438,7 +444,7 @@ def test_benchmark_on_the_shipped_sets():
     assert base["k1_kpa"] == pytest.approx(100 * np.mean(np.abs(110 - k1) / k1), abs=0.01)
     assert base["k2"] == pytest.approx(100 * np.mean(np.abs(600 - k2) / k2), abs=0.01)
     assert out["n_test_simulations"] == len(test.parameters)
-    assert out["train_seed"] not in out["test_seed"]
+    assert out["train_seed"] == [1, 11, 12] and not set(out["train_seed"]) & set(out["test_seed"])
     m = out["mape_percent"]
     assert m["c10_kpa"] < 0.5 * base["c10_kpa"] and m["k2"] < 0.75 * base["k2"]
     assert 0 < out["rom"]["held_out_relative_error_median"] < 0.1
@@ -468,6 +474,31 @@ def test_shipped_estimator_is_corrected_to_the_fine_mesh():
     assert out["0.7"]["extrapolation_flags_on_test_set"].get("sequence_shape", 0) <= 2
     rom = [out[k]["rom"]["held_out_relative_error_median"] for k in ("0.7", "1.0", "1.5")]
     assert rom[0] < rom[1] < rom[2]
+
+
+def test_shipped_sets_are_distinct_designs_and_the_third_level_chains():
+    """The training sets (seeds 1, 11, 12), the pair designs (3, 4, 6) and the test designs
+    (2, 5, 7, 8) share no sampled point; the third level's 0.5:2 runs are the first 8 of the
+    seed-4 and seed-6 pair designs and chain after the shipped levels."""
+    from skcornea.tonometry.material import (FINE_TEST_SET_FILES, PAIR_SET_FILES, TEST_SET_FILE,
+                                             THIRD_LEVEL_PAIR_SET_FILES, TRAIN_SET_FILES,
+                                             load_pairs)
+
+    train = [simset.load_compact_set(p) for p in TRAIN_SET_FILES]
+    assert [t.meta["seed"] for t in train] == [1, 11, 12]
+    assert all(t.meta["options"] == train[0].meta["options"] for t in train)
+    others = [simset.load_compact_set(p) for pair in PAIR_SET_FILES for p in pair]
+    others += [simset.load_compact_set(p) for p in (TEST_SET_FILE,) + FINE_TEST_SET_FILES]
+    rows = {tuple(r) for t in train for r in t.parameters}
+    assert len(rows) == 300
+    assert not rows & {tuple(r) for o in others for r in o.parameters}
+    levels, meshes = load_pairs(PAIR_SET_FILES + THIRD_LEVEL_PAIR_SET_FILES)
+    assert [m["element_size_mm"] for m in meshes] == [1.5, 1.0, 0.7, 0.5]
+    assert len(levels[2][0]) == 16
+    for fine07, fine05 in THIRD_LEVEL_PAIR_SET_FILES:
+        a, b = simset.load_compact_set(fine07), simset.load_compact_set(fine05)
+        assert list(b.indices) == list(range(8))
+        assert np.array_equal(b.parameters, a.parameters[:8])
 
 
 @pytest.mark.slow
@@ -502,16 +533,19 @@ def test_concat_compact_sets_pools_and_checks():
 
 def test_committed_cylinder_study_is_recomputed(tmp_path, capsys):
     """validation/airpuff-cylinder/: the committed table is recomputed from the committed runs
-    with the shipped estimator, and what the docs and CYLINDER_TOLERANCE_D draw from it holds:
-    the tolerance is the largest cylinder (in 0.25 D steps) at which the largest per-dioptre
-    bias of C10 and of k2 (Km input) stays under half the estimator's RMS error on its test
-    sets; the imaged meridian's power does not reduce C10's bias on R51 in every variant (why
-    it is not the default)."""
+    with the shipped estimator, and what the docs, CYLINDER_BIAS_PERCENT_PER_D,
+    CYLINDER_TOLERANCE_D and DEFAULT_KERATOMETRY draw from it holds: per geometry input, the
+    tolerance is the largest cylinder (in 0.25 D steps) at which the largest per-dioptre bias
+    of C10 and of k2 stays under half the estimator's RMS error on its test sets; the default
+    input is the one with the larger tolerance on R63 alone (the rule fixed before R63 was
+    simulated), although session 6's rule on R51 (which kept Km then) still fails."""
     import importlib.util
     import io
     from pathlib import Path
 
-    from skcornea.tonometry.material import CYLINDER_TOLERANCE_D, benchmark_material
+    from skcornea.tonometry.estimator import DEFAULT_KERATOMETRY
+    from skcornea.tonometry.material import (CYLINDER_BIAS_PERCENT_PER_D, CYLINDER_TOLERANCE_D,
+                                             benchmark_material)
 
     v = Path(__file__).resolve().parents[1] / "validation" / "airpuff-cylinder"
     if not (v / "cylinder.json").exists():
@@ -524,14 +558,31 @@ def test_committed_cylinder_study_is_recomputed(tmp_path, capsys):
         (v / "cylinder.json").read_text())
     toric = [r for r in out["rows"] if r["cylinder_d"] > 0]
     rms = benchmark_material(stream=io.StringIO(), repeats=1)["rms_relative_error_percent"]
-    per_d = {n: max(abs(r["mean"][n + "_change_percent"]) / r["cylinder_d"] for r in toric)
-             for n in ("c10_kpa", "k2")}
-    tolerance = min(0.5 * rms[n] / per_d[n] for n in per_d)
-    assert CYLINDER_TOLERANCE_D == math.floor(4 * tolerance) / 4
+
+    def per_dioptre(choice, rows):
+        return {n: max(abs(r[choice][n + "_change_percent"]) / r["cylinder_d"] for r in rows)
+                for n in ("c10_kpa", "k2")}
+
+    def tolerance(bias):
+        return math.floor(4 * min(0.5 * rms[n] / bias[n] for n in bias)) / 4
+
+    for choice in ("mean", "imaged_meridian"):
+        bias = per_dioptre(choice, toric)
+        assert bias == pytest.approx(CYLINDER_BIAS_PERCENT_PER_D[choice], abs=0.01)
+        assert CYLINDER_TOLERANCE_D[choice] == tolerance(bias)
+    # session 6's rule (the meridian only if it reduces both biases in every R51 variant)
+    # fails on C10, as with that session's estimator
     r51 = [r for r in toric if r["eye"] == "R51"]
     assert len(r51) == 3 and any(
         abs(r["imaged_meridian"]["c10_kpa_change_percent"])
         >= abs(r["mean"]["c10_kpa_change_percent"]) for r in r51)
+    # session 7's rule, written before R63 was simulated: the default is the input with the
+    # larger tolerance on R63 alone
+    r63 = [r for r in toric if r["eye"] == "R63"]
+    assert len(r63) == 3
+    tol63 = {c: tolerance(per_dioptre(c, r63)) for c in ("mean", "imaged_meridian")}
+    print("tolerance on R63 alone [D]:", tol63)
+    assert DEFAULT_KERATOMETRY.value == max(tol63, key=tol63.get)
 
 
 def test_finest_check_sets_are_the_test_designs_one_level_finer():

@@ -94,7 +94,8 @@ def test_chained_correction_reaches_the_finest_level():
     P, Pp, Pq, Pt = (latin_hypercube(n, R, s) for n, s in ((80, 1), (15, 2), (12, 4), (10, 3)))
     opts = EstimatorOptions(n_training=200, n_validation=50, n_members=1, epochs=1,
                             hidden=(4,), rom_degrees=(2,), rom_ridges=(0.0,),
-                            discrepancy_ridges=(0.0, 1e-2), cv_folds=3)
+                            discrepancy_ridges=(0.0, 1e-2), cv_folds=3, rom_kriging=(False,),
+                            discrepancy_kriging=(False,))  # kriging: test_tonometry_kriging
     one = (Pp, world(Pp, 0), world(Pp, 1))
     two = (Pq, world(Pq, 1), world(Pq, 2))
     chained = build_estimator(P, world(P, 0), np.zeros(9), T_MS, opts, pairs=[one, two])

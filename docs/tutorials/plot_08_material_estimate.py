@@ -69,7 +69,7 @@ print(f"IOP {result['iop_mmhg']} mmHg ({result['iop_source']}); extrapolating:"
 # ``skcornea bench material`` runs the estimator on an independent simulated test set and
 # prints the mean absolute percentage errors.  Its figures when the estimator was trained (the
 # shipped one; ``info`` records how it was built):
-print({k: est.info[k] for k in ("n_simulations", "pod_rank", "rom_degree",
+print({k: est.info[k] for k in ("n_simulations", "pod_rank", "rom_degree", "rom_kriging",
                                 "rom_cv_relative_error_median", "training_seconds")})
 # %%
 # The shipped estimator is multi-fidelity: its ROM, fitted to the coarse-mesh training set, is
@@ -97,15 +97,18 @@ print("extrapolating:", thin["extrapolating"], "--", caught[0].message)
 # %%
 # A toric cornea
 # --------------
-# The training eyes have no cylinder.  Above 2 D of anterior cylinder the estimate is flagged
-# too: in the package's cylinder study a dioptre moves the shipped estimator's k2 by up to
-# 5.6 % and C10 by up to 1.5 % (:doc:`/tonometry`, "A cylinder the training eyes lack").
+# The training eyes have no cylinder.  The geometry input of a toric cornea is by default the
+# power of the horizontal meridian the Corvis images; above 0.75 D of anterior cylinder the
+# estimate is flagged too: in the package's cylinder study a dioptre then moves the shipped
+# estimator's k2 by up to 2.9 % and C10 by up to 2.4 % (with Km as input, k2 by up to 24 %;
+# :doc:`/tonometry`, "A cylinder the training eyes lack").
 with warnings.catch_warnings(record=True) as caught:
     warnings.simplefilter("always", ExtrapolationWarning)
     toric = estimate_material(seq, {"km_d": 43.8, "cct_um": 565.0, "cylinder_d": 2.5,
                                     "flat_axis_deg": 0.0}, estimator=est)
 print("extrapolating:", toric["extrapolating"], f"-- C10 {toric['c10_kpa']:.1f} kPa,"
-      f" k2 {toric['k2']:.0f} (the topography's cylinder is not an input of the network)")
+      f" k2 {toric['k2']:.0f}; geometry input {toric['geometry']['km_d']:.2f} D, the imaged"
+      " meridian's power (the cylinder itself is not an input of the network)")
 
 # %%
 # Without an IOP, wIOP

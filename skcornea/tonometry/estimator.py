@@ -31,8 +31,9 @@ Zernike coefficients: the training geometries are rotationally symmetric conics 
 asphericities, whose Zernike coefficients are functions of these three numbers.
 """
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from enum import Enum
+from itertools import product
 import json
 from pathlib import Path
 import time
@@ -41,15 +42,15 @@ import warnings
 import numpy as np
 
 from skcornea.tonometry.network import MLPEnsemble
-from skcornea.tonometry.rom import (PODBasis, cross_validate_rom, decode, encode, fit_rom,
-                                    pod_basis)
+from skcornea.tonometry.rom import (Kriging, PODBasis, cross_validate_rom, decode, encode,
+                                    fit_rom, pod_basis)
 from skcornea.tonometry.simset import (GEOMETRY_NAMES, MATERIAL_NAMES, PARAMETER_NAMES,
                                        SamplingRanges, latin_hypercube)
 from skcornea.tonometry.wiop import ExtrapolationWarning
 
 __all__ = ["DEFAULT_POSITIONS_MM", "ESTIMATOR_FILE", "EstimatorOptions", "MaterialEstimator",
            "material_to_unit", "material_from_unit", "build_estimator", "load_estimator",
-           "KeratometryInput", "CORVIS_MERIDIAN_DEG", "geometry_of",
+           "KeratometryInput", "CORVIS_MERIDIAN_DEG", "DEFAULT_KERATOMETRY", "geometry_of",
            "estimate_from_deformation"]
 
 DEFAULT_POSITIONS_MM = np.linspace(-4.0, 4.0, 21)
@@ -73,10 +74,11 @@ class EstimatorOptions:
         Variance fraction the POD modes of the normalised sequences keep.
     max_rank : int
         Cap on the POD modes.
-    rom_degrees, rom_ridges : tuple
+    rom_degrees, rom_ridges, rom_kriging : tuple
         Candidate degrees and ridge penalties (per sample) of the ROM's polynomial
-        regression; the pair with the smallest mean cross-validated relative sequence error
-        is used.
+        regression, and whether to add the kriging of its residuals
+        (:func:`~skcornea.tonometry.rom.fit_kriging`); the combination with the smallest mean
+        cross-validated relative sequence error is used.
     cv_folds : int
         Folds of that cross-validation; its per-mode coefficient errors are the noise of the
         ROM-generated training set.
@@ -94,19 +96,24 @@ class EstimatorOptions:
     learning_rate : float
     seed : int
         Seeds the ROM samples and the networks.
-    discrepancy_degrees, discrepancy_ridges : tuple
+    discrepancy_degrees, discrepancy_ridges, discrepancy_kriging : tuple
         Candidates of the multi-fidelity correction (only with paired fine runs,
         :func:`skcornea.tonometry.multifidelity.select_discrepancy`: leave-one-out over the
         pairs).
     pairs_in_basis : bool
         With paired fine runs, take the POD of the coarse training sequences and the fine pair
         sequences together (else of the coarse ones only).
+    pairs_in_rom : bool
+        With paired fine runs, fit the ROM to the training simulations and the first level's
+        coarse pair simulations (on the training mesh too) together (else to the training
+        simulations only).
     """
 
     pod_energy: float = 0.99999
     max_rank: int = 12
     rom_degrees: tuple = (1, 2)
     rom_ridges: tuple = (1e-6, 1e-4, 1e-2)
+    rom_kriging: tuple = (False, True)
     cv_folds: int = 5
     rom_noise: float = 1.0
     n_training: int = 20000
@@ -119,7 +126,9 @@ class EstimatorOptions:
     seed: int = 0
     discrepancy_degrees: tuple = (0, 1)
     discrepancy_ridges: tuple = (1e-4, 1e-2, 1e-1)
+    discrepancy_kriging: tuple = (False, True)
     pairs_in_basis: bool = True
+    pairs_in_rom: bool = True
 
 
 def material_to_unit(material, ranges):
@@ -166,6 +175,8 @@ class MaterialEstimator:
     rom_weights : ndarray, optional
         Weights of the ROM that generated the training set (:attr:`rom`), the multi-fidelity
         correction included; None in files written before they were stored.
+    rom_kriging : tuple of Kriging
+        That ROM's kriging terms (:attr:`skcornea.tonometry.rom.SequenceROM.kriging`).
     """
 
     positions_mm: np.ndarray
@@ -181,6 +192,7 @@ class MaterialEstimator:
     residual_std_unit: np.ndarray = field(default_factory=lambda: np.zeros(3))
     info: dict = field(default_factory=dict)
     rom_weights: np.ndarray = None
+    rom_kriging: tuple = ()
 
     def inputs(self, coefficients, iop_geometry):
         """Network inputs from z (m, 1 + rank) and (IOP, Km, CCT, Rp/Ra) (m, 4)."""
@@ -219,7 +231,8 @@ class MaterialEstimator:
         return SequenceROM(basis=self.basis, positions_mm=self.positions_mm,
                            n_frames=len(self.times_ms), ranges=self.ranges,
                            degree=int(self.info["rom_degree"]),
-                           ridge=float(self.info["rom_ridge"]), weights=self.rom_weights)
+                           ridge=float(self.info["rom_ridge"]), weights=self.rom_weights,
+                           kriging=self.rom_kriging)
 
     def save(self, path):
         arrays = {"positions_mm": self.positions_mm, "times_ms": self.times_ms,
@@ -233,6 +246,9 @@ class MaterialEstimator:
                   "ranges": json.dumps(asdict(self.ranges)), "info": json.dumps(self.info)}
         if self.rom_weights is not None:
             arrays["rom_weights"] = self.rom_weights
+        for i, k in enumerate(self.rom_kriging):
+            arrays.update({f"rom_kriging{i}_{f.name}": getattr(k, f.name)
+                           for f in fields(Kriging)})
         arrays.update(self.network.to_arrays())
         np.savez_compressed(path, **arrays)
         return path
@@ -255,7 +271,11 @@ def load_estimator(path=None):
         coef_max=a["coef_max"], max_projection_error=float(a["max_projection_error"]),
         ranges=ranges, network=MLPEnsemble.from_arrays(a),
         residual_std_unit=a["residual_std_unit"], info=json.loads(str(a["info"])),
-        rom_weights=a.get("rom_weights"))
+        rom_weights=a.get("rom_weights"),
+        rom_kriging=tuple(Kriging(**{f.name: a[f"rom_kriging{i}_{f.name}"]
+                                     for f in fields(Kriging)})
+                          for i in range(sum(k.endswith("_weights") and k.startswith("rom_kriging")
+                                             for k in a))))
 
 
 def _pair_levels(pairs):
@@ -314,28 +334,33 @@ def build_estimator(parameters, snapshots, positions_mm, times_ms, options=None,
     P = np.asarray(parameters, dtype=float)
     S = np.asarray(snapshots, dtype=float)
     n_frames = len(times_ms)
-    shapes = S / np.linalg.norm(S, axis=1)[:, None]
     levels = _pair_levels(pairs)
+    n_rom_pairs = 0
+    if levels and opts.pairs_in_rom:  # the first level's coarse runs are on the training mesh
+        n_rom_pairs = len(levels[0][0])
+        P, S = np.vstack([P, levels[0][0]]), np.vstack([S, levels[0][1]])
+    shapes = S / np.linalg.norm(S, axis=1)[:, None]
     if opts.pairs_in_basis:
         shapes = np.vstack([shapes] + [Sf / np.linalg.norm(Sf, axis=1)[:, None]
                                        for _, _, Sf in levels])
     basis = pod_basis(shapes, opts.pod_energy, opts.max_rank)
     table, best = [], None
-    for degree in opts.rom_degrees:
-        for ridge in opts.rom_ridges:
-            res, err = cross_validate_rom(P, S, basis, degree, ridge, opts.cv_folds, opts.seed,
-                                          ranges)
-            table.append({"degree": degree, "ridge": ridge,
-                          "cv_relative_error_median": float(np.median(err)),
-                          "cv_relative_error_mean": float(np.mean(err))})
-            if best is None or np.mean(err) < best[0]:
-                best = (float(np.mean(err)), degree, ridge, res, err)
-    _, degree, ridge, res, cv_err = best
+    for kriging, degree, ridge in product(opts.rom_kriging, opts.rom_degrees, opts.rom_ridges):
+        res, err = cross_validate_rom(P, S, basis, degree, ridge, opts.cv_folds, opts.seed,
+                                      ranges, kriging=bool(kriging))
+        table.append({"degree": degree, "ridge": ridge, "kriging": bool(kriging),
+                      "cv_relative_error_median": float(np.median(err)),
+                      "cv_relative_error_mean": float(np.mean(err))})
+        if best is None or np.mean(err) < best[0]:
+            best = (float(np.mean(err)), degree, ridge, bool(kriging), res, err)
+    _, degree, ridge, kriging, res, cv_err = best
     noise = opts.rom_noise * res.std(axis=0)
-    rom = fit_rom(P, S, positions_mm, n_frames, ranges, degree=degree, ridge=ridge, basis=basis)
-    say(f"ROM: {rom.basis.rank} POD modes ({rom.basis.energy:.6f} of the variance); degree"
-        f" {degree}, ridge {ridge:g} chosen by {opts.cv_folds}-fold CV: relative sequence error"
-        f" median {np.median(cv_err):.4f}, max {cv_err.max():.4f}")
+    rom = fit_rom(P, S, positions_mm, n_frames, ranges, degree=degree, ridge=ridge, basis=basis,
+                  kriging=kriging)
+    say(f"ROM of {len(P)} simulations: {rom.basis.rank} POD modes ({rom.basis.energy:.6f} of"
+        f" the variance); degree {degree}, ridge {ridge:g}, kriging {kriging} chosen by"
+        f" {opts.cv_folds}-fold CV: relative sequence error median {np.median(cv_err):.4f},"
+        f" max {cv_err.max():.4f}")
     C = rom.encode(S)
     proj_err = rom.relative_error(P, S)[1]
     mf_info = None
@@ -346,7 +371,7 @@ def build_estimator(parameters, snapshots, positions_mm, times_ms, options=None,
         for k, (P_pair, Sc_pair, Sf_pair) in enumerate(levels):
             disc, mf_table, mf_res, uncorrected = select_discrepancy(
                 basis, P_pair, Sc_pair, Sf_pair, ranges, opts.discrepancy_degrees,
-                opts.discrepancy_ridges)
+                opts.discrepancy_ridges, opts.discrepancy_kriging)
             lower_rom = rom
             rom = corrected_rom(rom, disc)
             noise = np.sqrt(noise ** 2 + mf_res.std(axis=0) ** 2)
@@ -358,11 +383,13 @@ def build_estimator(parameters, snapshots, positions_mm, times_ms, options=None,
             rom_fine_err = (np.linalg.norm(decode(basis, z_loo) - Sf_pair, axis=1)
                             / np.linalg.norm(Sf_pair, axis=1))
             chosen = next(r for r in mf_table if r["degree"] == disc.degree
-                          and r["ridge"] == disc.ridge)
+                          and r["ridge"] == disc.ridge
+                          and r["kriging"] == (disc.kriging is not None))
             discs.append(disc)
             mf_levels.append({
                 "n_pairs": int(len(P_pair)), "discrepancy_degree": disc.degree,
-                "discrepancy_ridge": disc.ridge, "cv_table": mf_table,
+                "discrepancy_ridge": disc.ridge,
+                "discrepancy_kriging": disc.kriging is not None, "cv_table": mf_table,
                 "pairs_uncorrected_relative_error_mean": float(uncorrected.mean()),
                 "pairs_loo_corrected_relative_error_mean": chosen["loo_relative_error_mean"],
                 "lower_rom_on_fine_pairs_relative_error_median": float(np.median(
@@ -371,7 +398,8 @@ def build_estimator(parameters, snapshots, positions_mm, times_ms, options=None,
                     float(np.median(rom_fine_err)),
                 "discrepancy_loo_std": mf_res.std(axis=0).tolist()})
             say(f"multi-fidelity level {k + 1}: {len(P_pair)} pairs, discrepancy degree"
-                f" {disc.degree}, ridge {disc.ridge:g} (leave-one-out); coarse vs fine"
+                f" {disc.degree}, ridge {disc.ridge:g}, kriging {disc.kriging is not None}"
+                " (leave-one-out); coarse vs fine"
                 f" sequences {uncorrected.mean():.4f} -> corrected"
                 f" {chosen['loo_relative_error_mean']:.4f} (mean relative error)")
         # every z carried to the finest mesh by the corrections above its own level
@@ -412,8 +440,10 @@ def build_estimator(parameters, snapshots, positions_mm, times_ms, options=None,
     y_mean = net.member_outputs(x_va).mean(axis=0)
     residual = (y_mean - y_va).std(axis=0)
     info = {"options": asdict(opts), "n_simulations": int(len(P)),
+            "n_pair_simulations_in_rom": int(n_rom_pairs),
             "pod_rank": int(rom.basis.rank), "pod_energy": float(rom.basis.energy),
-            "rom_degree": int(degree), "rom_ridge": float(ridge), "rom_cv_table": table,
+            "rom_degree": int(degree), "rom_ridge": float(ridge), "rom_kriging": kriging,
+            "rom_cv_table": table,
             "rom_cv_relative_error_median": float(np.median(cv_err)),
             "rom_cv_relative_error_max": float(cv_err.max()),
             "rom_noise_std": noise.tolist(),
@@ -425,7 +455,7 @@ def build_estimator(parameters, snapshots, positions_mm, times_ms, options=None,
     info["residual_std_unit"] = residual.tolist()
     info["multi_fidelity"] = mf_info
     return replace(est, network=net, residual_std_unit=residual, info=info,
-                   rom_weights=rom.weights)
+                   rom_weights=rom.weights, rom_kriging=rom.kriging)
 
 
 class KeratometryInput(Enum):
@@ -444,8 +474,19 @@ class KeratometryInput(Enum):
 CORVIS_MERIDIAN_DEG = 0.0
 """The meridian the Corvis ST's Scheimpflug camera images: horizontal [deg]."""
 
+DEFAULT_KERATOMETRY = KeratometryInput.IMAGED_MERIDIAN
+"""The default geometry input of a toric cornea (:func:`geometry_of`,
+:func:`skcornea.tonometry.material.estimate_material`, ``skcornea material estimate``).  With
+the estimator of session 7, Km as input lets a cylinder move k2 by up to 24 % per dioptre
+(R13, R51, R63 in ``validation/airpuff-cylinder``), the imaged meridian's power by up to 3 %
+(and C10 by up to 2.5 % against 0.6 %); the choice followed a rule written down before the
+third eye (R63) was simulated: the input whose cylinder tolerance
+(:data:`~skcornea.tonometry.material.CYLINDER_TOLERANCE_D`'s rule) on R63 alone is larger
+(5.25 D against 0.25 D).  Km was the default before, by session 6's rule on R51, which the
+imaged meridian failed on C10 with that session's estimator (and fails again with this one)."""
 
-def geometry_of(topography, keratometry=KeratometryInput.MEAN):
+
+def geometry_of(topography, keratometry=DEFAULT_KERATOMETRY):
     r"""(K [D], CCT [um], Rp/Ra) of a :class:`skcornea.eye.SummaryTopography`: the estimator's
     geometry inputs.
 
@@ -453,12 +494,12 @@ def geometry_of(topography, keratometry=KeratometryInput.MEAN):
     ----------
     topography : skcornea.eye.SummaryTopography
     keratometry : KeratometryInput or str
-        ``"mean"`` (default): Km and the posterior apical radius over 337.5 / Km;
-        ``"imaged_meridian"``: the anterior power of the horizontal meridian,
-        :math:`K(0) = K_1 + (K_2 - K_1)\sin^2(0 - \alpha_{flat})`, and the posterior radius
-        over 337.5 / K(0).  On two eyes the latter removes most of the bias a cylinder causes
-        in k2 but not that in C10 (``docs/tonometry.rst``, "A cylinder the training eyes
-        lack"), so it is not the default.
+        ``"imaged_meridian"`` (default, :data:`DEFAULT_KERATOMETRY`): the anterior power of
+        the horizontal meridian, :math:`K(0) = K_1 + (K_2 - K_1)\sin^2(0 - \alpha_{flat})`,
+        and the posterior radius over 337.5 / K(0); ``"mean"``: Km and the posterior apical
+        radius over 337.5 / Km.  Without cylinder the two agree.  On three eyes the meridian
+        removes most of the bias a cylinder causes in k2 and adds some to C10
+        (``docs/tonometry.rst``, "A cylinder the training eyes lack").
     """
     from skcornea import units
 

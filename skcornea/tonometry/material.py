@@ -1,7 +1,7 @@
 r"""Workflows of the material estimator: train it, benchmark it, apply it to a Corvis file.
 
-- :func:`train_material_estimator`: ROM + network from a simulation set (default: the shipped
-  compact training set :data:`TRAIN_SET_FILE`) and, for the multi-fidelity correction, paired
+- :func:`train_material_estimator`: ROM + network from simulation sets (default: the shipped
+  compact training sets :data:`TRAIN_SET_FILES`) and, for the multi-fidelity correction, paired
   coarse/fine sets (:data:`PAIR_SET_FILES`), reproducible from the seed of
   :class:`~skcornea.tonometry.estimator.EstimatorOptions`; ``skcornea tonometry train``.
 - :func:`benchmark_material`: on independent simulated test sets (default
@@ -28,17 +28,22 @@ from skcornea.tonometry.simset import (MATERIAL_NAMES, PARAMETER_NAMES, concat_c
                                        load_compact_set)
 from skcornea.tonometry.wiop import ExtrapolationWarning
 
-__all__ = ["TRAIN_SET_FILE", "TEST_SET_FILE", "MESH_CHECK_FILES", "PAIR_SET_FILES",
+__all__ = ["TRAIN_SET_FILE", "TRAIN_SET_FILES", "TEST_SET_FILE", "MESH_CHECK_FILES",
+           "PAIR_SET_FILES", "THIRD_LEVEL_PAIR_SET_FILES",
            "FINE_TEST_SET_FILE", "FINE_TEST_SET_FILES", "FINER_TEST_SET_FILE",
            "FINER_TEST_SET_FILES", "FINEST_CHECK_SET_FILES", "load_pairs",
-           "CYLINDER_TOLERANCE_D",
+           "CYLINDER_BIAS_PERCENT_PER_D", "CYLINDER_TOLERANCE_D",
            "train_material_estimator",
            "benchmark_material", "estimate_material", "mape"]
 
 _DATA = Path(__file__).parent / "data"
 TRAIN_SET_FILE = _DATA / "airpuff_set_train.npz"
-"""The shipped training simulations (compact form of ``skcornea tonometry simulate-set --n 100
---seed 1``)."""
+"""The first shipped training simulations (compact form of ``skcornea tonometry simulate-set
+--n 100 --seed 1``)."""
+TRAIN_SET_FILES = (TRAIN_SET_FILE, _DATA / "airpuff_set_train_s11.npz",
+                   _DATA / "airpuff_set_train_s12.npz")
+"""The shipped training simulations, pooled: :data:`TRAIN_SET_FILE` and ``--n 100 --seed 11``
+and ``--n 100 --seed 12`` (300 on the training mesh)."""
 TEST_SET_FILE = _DATA / "airpuff_set_test.npz"
 """The shipped independent test simulations (``--n 25 --seed 2``)."""
 MESH_CHECK_FILES = (_DATA / "airpuff_set_meshcheck_coarse.npz",
@@ -56,6 +61,15 @@ PAIR_SET_FILES = (MESH_CHECK_FILES,
 (:func:`load_pairs`): ``--n 12 --seed 3``, ``--n 16 --seed 4`` and ``--n 16 --seed 6`` on the
 training mesh and on the 1.0 mm / 2-layer mesh (44 pairs), and the same designs on the
 1.0 mm / 2-layer and the 0.7 mm / 2-layer mesh."""
+THIRD_LEVEL_PAIR_SET_FILES = (
+    (_DATA / "airpuff_set_pairs4_fine07.npz", _DATA / "airpuff_set_pairs4_fine05.npz"),
+    (_DATA / "airpuff_set_pairs6_fine07.npz", _DATA / "airpuff_set_pairs6_fine05.npz"))
+"""A third correction level, 0.7 mm / 2 layers -> 0.5 mm / 2 layers: the first 8 runs of the
+seed-4 and seed-6 pair designs on 0.5:2 (``--element-size 0.5 --divisions 2 --chunk 8``),
+paired with the same runs on 0.7:2 (16 pairs).  Not in the shipped estimator: with them its
+generation would take 3.7 h, over the issue's 3 h (``docs/tonometry.rst``, "One level
+finer"); ``skcornea tonometry train --pairs`` with :data:`PAIR_SET_FILES` and these builds the
+three-level estimator."""
 FINE_TEST_SET_FILE = _DATA / "airpuff_set_test_fine.npz"
 """The independent test set on the 1.0 mm / 2-layer mesh (``--n 20 --seed 5 --element-size
 1.0 --divisions 2``; used for nothing else): the first of :data:`FINE_TEST_SET_FILES`."""
@@ -82,6 +96,12 @@ def mape(estimate, truth):
     """Mean absolute percentage error per column, 100 mean(|e - t| / |t|)."""
     e, t = np.atleast_2d(estimate), np.atleast_2d(truth)
     return 100.0 * np.mean(np.abs(e - t) / np.abs(t), axis=0)
+
+
+def _load_sets(paths):
+    """One pooled :class:`~skcornea.tonometry.simset.CompactSet` of a set path or paths."""
+    return concat_compact_sets(load_compact_set(p) for p in (
+        [paths] if isinstance(paths, (str, Path)) else paths))
 
 
 def _per_parameter(values, digits=2):
@@ -151,8 +171,9 @@ def train_material_estimator(train_set=None, out=None, options=None, progress=No
 
     Parameters
     ----------
-    train_set : str or Path, optional
-        A compact set file or a set folder (default :data:`TRAIN_SET_FILE`).
+    train_set : str, Path or sequence of them, optional
+        Compact set files or set folders on one mesh, pooled (default
+        :data:`TRAIN_SET_FILES`).
     out : str or Path, optional
         Where to write it (default: not written).
     options : EstimatorOptions, optional
@@ -167,7 +188,7 @@ def train_material_estimator(train_set=None, out=None, options=None, progress=No
     -------
     MaterialEstimator
     """
-    s = load_compact_set(train_set or TRAIN_SET_FILE)
+    s = _load_sets(train_set or TRAIN_SET_FILES)
     pair_arrays = None
     if pairs:
         pair_arrays, meshes = load_pairs(pairs)
@@ -206,8 +227,8 @@ def benchmark_material(estimator=None, train_set=None, test_set=None, retrain=Fa
     ----------
     estimator : str, Path or MaterialEstimator, optional
         Default: the shipped one.
-    train_set : str or Path, optional
-        Default: the shipped training set.
+    train_set : str, Path or sequence of them, optional
+        Default: the shipped training sets, :data:`TRAIN_SET_FILES`.
     test_set : str, Path or sequence of them, optional
         Compact test sets, pooled (:func:`~skcornea.tonometry.simset.concat_compact_sets`);
         default the shipped ones on the finest level, :data:`FINER_TEST_SET_FILES`
@@ -225,11 +246,8 @@ def benchmark_material(estimator=None, train_set=None, test_set=None, retrain=Fa
     -------
     dict
     """
-    train = load_compact_set(train_set or TRAIN_SET_FILE)
-    if test_set is None:
-        test_set = FINER_TEST_SET_FILES
-    test = concat_compact_sets(load_compact_set(p) for p in (
-        [test_set] if isinstance(test_set, (str, Path)) else test_set))
+    train = _load_sets(train_set or TRAIN_SET_FILES)
+    test = _load_sets(FINER_TEST_SET_FILES if test_set is None else test_set)
     if retrain:
         est = train_material_estimator(train_set, options=None, pairs=pairs)
     elif estimator is None or isinstance(estimator, (str, Path)):
@@ -315,19 +333,29 @@ def benchmark_material(estimator=None, train_set=None, test_set=None, retrain=Fa
     return out
 
 
-CYLINDER_TOLERANCE_D = 2.0
-"""Anterior cylinder [D] above which :func:`estimate_material` warns that it extrapolates.
-The training eyes are rotationally symmetric; in ``validation/airpuff-cylinder`` (R13, R51;
-Km as input) a cylinder moves the shipped estimator's C10 by at most 1.5 % and k2 by at most
-5.6 % per dioptre, so up to 2 D both stay under half its RMS errors on the test sets (11.8 %,
-22.5 %): the rule is the largest such cylinder, rounded down to 0.25 D.  (The previous
-estimator, corrected to 1.0:2 only, moved k2 by up to 15 % per dioptre: the bias depends on
-the estimator.)"""
+CYLINDER_BIAS_PERCENT_PER_D = {
+    "mean": {"c10_kpa": 0.57, "k2": 23.59},
+    "imaged_meridian": {"c10_kpa": 2.45, "k2": 2.94},
+}
+"""Largest change of the shipped estimator's C10 and k2 per dioptre of anterior cylinder
+[%/D], per geometry input (:class:`~skcornea.tonometry.estimator.KeratometryInput` values),
+over the toric variants of ``validation/airpuff-cylinder`` (R13, R51, R63; each against the
+same eye without cylinder); a test recomputes them from the committed runs.  The training eyes
+are rotationally symmetric, so these are extrapolation biases."""
+
+CYLINDER_TOLERANCE_D = {"mean": 0.0, "imaged_meridian": 0.75}
+"""Anterior cylinder [D] above which :func:`estimate_material` warns that it extrapolates, per
+geometry input: the largest cylinder, in 0.25 D steps, at which both biases of
+:data:`CYLINDER_BIAS_PERCENT_PER_D` stay under half the shipped estimator's RMS errors on its
+test runs (C10 4.1 %, k2 9.5 %); a test recomputes the rule.  With Km as input a toric eye's
+k2 is biased by up to ~24 % per dioptre, so every cylinder is warned about; the imaged
+meridian's power (the default, :data:`~skcornea.tonometry.estimator.DEFAULT_KERATOMETRY`)
+trades most of that for a C10 bias of up to 2.5 % per dioptre."""
 
 
 def estimate_material(sequence, topography=None, iop_mmhg=None, estimator=None,
-                      allow_extrapolation=False, keratometry="mean",
-                      cylinder_tolerance_d=CYLINDER_TOLERANCE_D):
+                      allow_extrapolation=False, keratometry=None,
+                      cylinder_tolerance_d=None):
     """Parameters of one eye from a Corvis sequence.
 
     Parameters
@@ -343,14 +371,16 @@ def estimate_material(sequence, topography=None, iop_mmhg=None, estimator=None,
     estimator : MaterialEstimator, optional
     allow_extrapolation : bool
         Accept a time of maximum velocity outside Eq. (1)'s validity range (warned).
-    keratometry : {"mean", "imaged_meridian"}
+    keratometry : {"imaged_meridian", "mean"}, optional
         The geometry input of a toric cornea
-        (:class:`~skcornea.tonometry.estimator.KeratometryInput`): Km (default) or the power
-        of the imaged horizontal meridian.
-    cylinder_tolerance_d : float
+        (:class:`~skcornea.tonometry.estimator.KeratometryInput`): the power of the imaged
+        horizontal meridian or Km; default
+        :data:`~skcornea.tonometry.estimator.DEFAULT_KERATOMETRY` (the meridian).
+    cylinder_tolerance_d : float, optional
         A larger anterior cylinder [D] is warned about (an
         :class:`~skcornea.tonometry.wiop.ExtrapolationWarning`, and ``cylinder_d`` in
-        ``extrapolating``); default :data:`CYLINDER_TOLERANCE_D`.
+        ``extrapolating``); default :data:`CYLINDER_TOLERANCE_D` of the ``keratometry``
+        input.
 
     Returns
     -------
@@ -361,7 +391,7 @@ def estimate_material(sequence, topography=None, iop_mmhg=None, estimator=None,
         ``keratometry`` input used.
     """
     from skcornea.eye import Keratometry, SummaryTopography
-    from skcornea.tonometry.estimator import KeratometryInput, geometry_of
+    from skcornea.tonometry.estimator import DEFAULT_KERATOMETRY, KeratometryInput, geometry_of
 
     est = estimator or load_estimator()
     topo = topography if topography is not None else sequence.topography
@@ -375,7 +405,7 @@ def estimate_material(sequence, topography=None, iop_mmhg=None, estimator=None,
                                                      float(topo.get("cylinder_d", 0.0)),
                                                      float(topo.get("flat_axis_deg", 0.0))),
             cct_um=float(topo["cct_um"]), posterior_radius_mm=topo.get("posterior_radius_mm"))
-    choice = KeratometryInput(keratometry)
+    choice = KeratometryInput(DEFAULT_KERATOMETRY if keratometry is None else keratometry)
     k_d, cct, ratio = geometry_of(topo, choice)
     if iop_mmhg is None:
         iop_mmhg = sequence.iop_mmhg
@@ -383,12 +413,15 @@ def estimate_material(sequence, topography=None, iop_mmhg=None, estimator=None,
     out = estimate_from_deformation(d, sequence.times_ms, k_d, cct, ratio, iop_mmhg, est,
                                     allow_extrapolation)
     cyl = topo.keratometry.cylinder_d
-    if cyl > cylinder_tolerance_d:
+    tolerance = (CYLINDER_TOLERANCE_D[choice.value] if cylinder_tolerance_d is None
+                 else float(cylinder_tolerance_d))
+    if cyl > tolerance:
         out["extrapolating"].append("cylinder_d")
-        warnings.warn(f"cylinder_d = {cyl:.3g} D exceeds {cylinder_tolerance_d:g} D: the"
-                      " training eyes have no cylinder (per dioptre it moves C10 by up to"
-                      " 1.5 % and k2 by up to 5.6 %, validation/airpuff-cylinder):"
-                      " extrapolating",
+        bias = CYLINDER_BIAS_PERCENT_PER_D[choice.value]
+        warnings.warn(f"cylinder_d = {cyl:.3g} D exceeds {tolerance:g} D: the training eyes"
+                      f" have no cylinder (with the {choice.value!r} keratometry input, per"
+                      f" dioptre it moves C10 by up to {bias['c10_kpa']:g} % and k2 by up to"
+                      f" {bias['k2']:g} %, validation/airpuff-cylinder): extrapolating",
                       ExtrapolationWarning, stacklevel=2)
     out["geometry"] |= {"keratometry": choice.value,
                         "topography_km_d": float(topo.keratometry.km_d),

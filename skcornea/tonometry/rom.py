@@ -40,7 +40,31 @@ the inputs mapped to [0, 1] over their sampling ranges,
 [Choices: the deformation depends on stiffness, pressure and thickness roughly as power laws,
 so low-degree polynomials of the logarithms fit, and the amplitude/shape split halved the
 cross-validated error on the first 46 simulations of the training set (degree 2:
-median 3.7 % against 6.2 %).]  The error on simulations the ROM did not see is
+median 3.7 % against 6.2 %).]
+
+Kriging of the residuals (``kriging=True``): the polynomial leaves a smooth, non-polynomial
+part, so each component j of z may add a Gaussian-process (kriging) interpolation of the
+trend's residuals :math:`r_j = z_j - W_j^T \phi`,
+
+.. math::
+
+    \hat z_j(p) = W_j^T \phi(\xi) + k_j(\xi, X)\,(K_j + \sigma_j^2 I)^{-1} r_j, \qquad
+    k_j(\xi, \xi') = a_j^2\, M_{5/2}\big(\|(\xi - \xi') / \ell_j\|\big),
+
+with X the training inputs, :math:`M_{5/2}` the Matérn kernel of smoothness 5/2 with one
+length scale per input (automatic relevance determination), and :math:`a_j, \ell_j,
+\sigma_j` maximising the marginal likelihood (Rasmussen & Williams, *Gaussian Processes for
+Machine Learning*, MIT Press 2006, Eqs. (2.25), (2.30), (4.17); fitted by scikit-learn's
+``GaussianProcessRegressor``, :func:`fit_kriging`).  [Choice: one process per component
+because their residuals differ in size and smoothness (one process for all of them, scaled
+per component, halved the error where per-component kriging quartered it: 5-fold
+cross-validation on the 144 training-mesh simulations of the shipped estimator, median
+relative sequence error 1.6 % (degree 2) -> 0.66 % (joint) -> 0.29 % (per component), both
+on a degree-1 trend); Matérn 5/2 rather than the squared exponential, which did worse than no
+kriging there (4.5 %).]  The trend's degree and penalty and whether to krige are chosen by
+cross-validation (:func:`cross_validate_rom`, ``EstimatorOptions.rom_kriging``).
+
+The error on simulations the ROM did not see is
 :meth:`SequenceROM.relative_error` (``skcornea bench material`` prints it);
 :func:`cross_validate_rom` gives the k-fold error used to choose the degree and the penalty.
 """
@@ -50,8 +74,10 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 __all__ = ["PODBasis", "sequence_vector", "profile_deformation", "pod_basis",
-           "polynomial_features", "log_unit_inputs", "ridge_regression", "SequenceROM", "encode",
-           "decode", "fit_rom", "cross_validate_rom"]
+           "polynomial_features", "log_unit_inputs", "ridge_regression", "KRIGING_NU",
+           "KRIGING_JITTER",
+           "Kriging", "fit_kriging", "SequenceROM", "encode", "decode", "fit_rom",
+           "cross_validate_rom"]
 
 
 @dataclass(frozen=True)
@@ -175,6 +201,109 @@ def polynomial_features(xi, degree):
     return np.column_stack(cols)
 
 
+KRIGING_NU = 2.5
+"""Smoothness of the Matérn kernel of :class:`Kriging` (module docstring)."""
+KRIGING_JITTER = 1e-10
+"""Added to the diagonal of the scaled kernel matrix besides the fitted noise (scikit-learn's
+``alpha``), for a stable Cholesky factorisation where the noise reaches its lower bound."""
+
+
+@dataclass(frozen=True)
+class Kriging:
+    r"""Kriging (Gaussian-process) interpolation of residuals, one process per component
+    (module docstring): the predictive mean :math:`a_j^2 M_{5/2}(\xi, X; \ell_j)\,
+    (K_j + \sigma_j^2 I)^{-1} r_j = M_{5/2}(\xi, X; \ell_j)\, w_j`, with
+    :math:`K_j = a_j^2 M_{5/2}(X, X; \ell_j)`.
+
+    Attributes
+    ----------
+    inputs : ndarray (m, d)
+        Training inputs X (unit-scaled, :func:`log_unit_inputs`).
+    length_scales : ndarray (k, d)
+        :math:`\ell_j` of each component's kernel.
+    weights : ndarray (k, m)
+        :math:`w_j = a_j^2 (K_j + \sigma_j^2 I)^{-1} r_j` per component.
+    amplitudes, noise : ndarray (k,)
+        :math:`a_j^2` and :math:`\sigma_j^2` relative to the variance of the component's
+        residuals (the fit's scaling; a start for refits, :func:`fit_kriging`).
+    """
+
+    inputs: np.ndarray
+    length_scales: np.ndarray
+    weights: np.ndarray
+    amplitudes: np.ndarray
+    noise: np.ndarray
+
+    def __call__(self, xi):
+        """Predicted residuals (m', k) at inputs xi (m', d)."""
+        from sklearn.gaussian_process.kernels import Matern
+
+        xi = np.atleast_2d(np.asarray(xi, dtype=float))
+        return np.column_stack([Matern(length_scale=ls, nu=KRIGING_NU)(xi, self.inputs) @ w
+                                for ls, w in zip(self.length_scales, self.weights)])
+
+
+def fit_kriging(inputs, residuals, start=None):
+    """Fit :class:`Kriging` to residuals (m, k) at inputs (m, d), one process per column.
+
+    Each column is scaled to unit standard deviation and fitted by scikit-learn's
+    ``GaussianProcessRegressor`` with the kernel ``ConstantKernel * Matern(nu=2.5,
+    length_scale per input) + WhiteKernel`` (the white part is the noise sigma^2 and does not
+    enter the prediction), hyperparameters by maximum marginal likelihood (L-BFGS-B) from one
+    start, deterministic: unit amplitude and length scales and noise 1e-3, or those of
+    ``start``.  Length scales are bounded to [1e-2, 1e3] (inputs in [0, 1]); a bound reached
+    only means that input does not matter to that component.
+
+    Parameters
+    ----------
+    inputs : array_like (m, d)
+    residuals : array_like (m, k)
+    start : Kriging, optional
+        Start the optimisation from its hyperparameters (a refit on a subset, as in
+        cross-validation: the same optimum is found in far fewer iterations).
+    """
+    import warnings
+
+    from sklearn.exceptions import ConvergenceWarning
+    from sklearn.gaussian_process import GaussianProcessRegressor
+    from sklearn.gaussian_process.kernels import ConstantKernel, Matern, WhiteKernel
+
+    X = np.atleast_2d(np.asarray(inputs, dtype=float))
+    R = np.asarray(residuals, dtype=float)
+    if len(R) != len(X):
+        raise ValueError(f"residuals have {len(R)} rows, the inputs {len(X)}: need one row of"
+                         " residuals per input")
+    R = R.reshape(len(X), -1)
+    bounds = {"amplitude": (1e-3, 1e3), "length": (1e-2, 1e3), "noise": (1e-8, 1.0)}
+    scales, weights, amplitudes, noise = [], [], [], []
+    for j, r in enumerate(R.T):
+        a0, l0, n0 = ((1.0, np.ones(X.shape[1]), 1e-3) if start is None else
+                      (start.amplitudes[j], start.length_scales[j], start.noise[j]))
+        sd = float(r.std())
+        if sd == 0.0:
+            scales.append(np.asarray(l0, dtype=float))
+            weights.append(np.zeros(len(X)))
+            amplitudes.append(a0)
+            noise.append(n0)
+            continue
+        kernel = (ConstantKernel(np.clip(a0, *bounds["amplitude"]), bounds["amplitude"])
+                  * Matern(np.clip(l0, *bounds["length"]), bounds["length"], nu=KRIGING_NU)
+                  + WhiteKernel(np.clip(n0, *bounds["noise"]), bounds["noise"]))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ConvergenceWarning)
+            gp = GaussianProcessRegressor(kernel, alpha=KRIGING_JITTER, optimizer="fmin_l_bfgs_b",
+                                          n_restarts_optimizer=0).fit(X, r / sd)
+        amplitude = gp.kernel_.k1.k1.constant_value
+        scales.append(np.atleast_1d(gp.kernel_.k1.k2.length_scale).astype(float)
+                      * np.ones(X.shape[1]))
+        weights.append(sd * amplitude * gp.alpha_)
+        amplitudes.append(amplitude)
+        noise.append(gp.kernel_.k2.noise_level)
+    return Kriging(inputs=X.copy(), length_scales=np.array(scales), weights=np.array(weights),
+                   amplitudes=np.array(amplitudes, dtype=float),
+                   noise=np.array(noise, dtype=float))
+
+
 @dataclass(frozen=True)
 class SequenceROM:
     """Amplitude/shape representation of sequences and the regression from the sampled
@@ -191,7 +320,11 @@ class SequenceROM:
     degree : int
     ridge : float
     weights : ndarray (n_features, 1 + rank)
-        Regression of z = (ln ||s||, c).
+        Polynomial regression (the trend) of z = (ln ||s||, c).
+    kriging : tuple of Kriging
+        Kriging terms added to the trend (module docstring): () for the trend alone, one for
+        the kriging of its residuals, and one more per multi-fidelity correction that krigs its
+        own (:func:`~skcornea.tonometry.multifidelity.corrected_rom`).
     """
 
     basis: PODBasis
@@ -201,6 +334,7 @@ class SequenceROM:
     degree: int
     ridge: float
     weights: np.ndarray
+    kriging: tuple = ()
 
     def inputs(self, parameters):
         """xi in [0, 1]^7 of parameters (m, 7): logarithms, unit-scaled over the ranges."""
@@ -216,7 +350,9 @@ class SequenceROM:
 
     def representation(self, parameters):
         """Predicted z (m, 1 + rank)."""
-        return polynomial_features(self.inputs(parameters), self.degree) @ self.weights
+        xi = self.inputs(parameters)
+        return polynomial_features(xi, self.degree) @ self.weights + sum(
+            k(xi) for k in self.kriging)
 
     def sequences(self, parameters):
         """Predicted sequence vectors (m, n_frames n_x)."""
@@ -283,7 +419,7 @@ def decode(basis, z):
 
 
 def fit_rom(parameters, snapshots, positions_mm, n_frames, ranges=None, energy=0.99999,
-            max_rank=12, degree=2, ridge=1e-4, basis=None):
+            max_rank=12, degree=2, ridge=1e-4, basis=None, kriging=False, kriging_start=None):
     """Fit a :class:`SequenceROM` to simulated sequences.
 
     Parameters
@@ -305,6 +441,10 @@ def fit_rom(parameters, snapshots, positions_mm, n_frames, ranges=None, energy=0
     basis : PODBasis, optional
         Use this basis of normalised sequences (e.g. a larger set's, for cross-validation on
         fixed modes) instead of the POD of ``snapshots``.
+    kriging : bool
+        Add the kriging of the trend's residuals (:func:`fit_kriging`, module docstring).
+    kriging_start : Kriging, optional
+        Start of its hyperparameter optimisation (:func:`fit_kriging`).
 
     Returns
     -------
@@ -324,16 +464,22 @@ def fit_rom(parameters, snapshots, positions_mm, n_frames, ranges=None, energy=0
     rom = SequenceROM(basis=basis, positions_mm=np.asarray(positions_mm, dtype=float),
                       n_frames=int(n_frames), ranges=ranges or SamplingRanges(),
                       degree=int(degree), ridge=float(ridge), weights=np.zeros(0))
-    W = ridge_regression(polynomial_features(rom.inputs(P), degree), rom.encode(S), ridge)
-    return replace(rom, weights=W)
+    xi, Z = rom.inputs(P), rom.encode(S)
+    Phi = polynomial_features(xi, degree)
+    W = ridge_regression(Phi, Z, ridge)
+    return replace(rom, weights=W, kriging=(fit_kriging(xi, Z - Phi @ W, kriging_start),)
+                   if kriging else ())
 
 
 def cross_validate_rom(parameters, snapshots, basis, degree, ridge, folds=5, seed=0,
-                       ranges=None):
+                       ranges=None, kriging=False):
     """k-fold cross-validation of the regression on fixed POD modes.
 
     The modes are the whole set's (so that the coefficients of different folds are
-    comparable); each fold's regression is fitted without it and predicts it.
+    comparable); each fold's regression is fitted without it and predicts it.  With
+    ``kriging``, each fold's hyperparameters are optimised again starting from those fitted to
+    the whole set (:func:`fit_kriging`'s ``start``: the held-out samples inform the start, not
+    the fold's optimum; it makes the folds several times faster).
 
     Returns
     -------
@@ -351,10 +497,12 @@ def cross_validate_rom(parameters, snapshots, basis, degree, ridge, folds=5, see
     res = np.zeros_like(Z)
     err = np.zeros(len(P))
     positions = np.zeros(1)
+    start = (fit_rom(P, S, positions, 1, ranges, degree=degree, ridge=ridge, basis=basis,
+                     kriging=True).kriging[0] if kriging else None)
     for f in parts:
         keep = np.setdiff1d(np.arange(len(P)), f)
         rom = fit_rom(P[keep], S[keep], positions, 1, ranges, degree=degree, ridge=ridge,
-                      basis=basis)
+                      basis=basis, kriging=kriging, kriging_start=start)
         res[f] = rom.representation(P[f]) - Z[f]
         err[f] = rom.relative_error(P[f], S[f])[0]
     return res, err

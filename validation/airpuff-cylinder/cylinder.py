@@ -6,10 +6,11 @@ cohort eyes), 3 D with it vertical (90 deg), and R13's own (1.10 D at 170.9 deg)
 each on the 1.0 mm / 2-layer mesh (the fine level of the estimator's first correction), then
 an estimator (default the shipped one) on each sequence with the eye's IOP, its geometry input
 both Km and the imaged meridian's power (``geometry_of``).  R51 (C10 42.5 kPa, k2 252, 2.7 D
-at 29.3 deg, CCT 506 um) repeats the check on a softer, thinner eye.  The sequence is read along the
-horizontal meridian, as the Corvis images it.
+at 29.3 deg, CCT 506 um) repeats the check on a softer, thinner eye, and R63 (C10 94.7 kPa,
+k2 736, 1.0 D at 170 deg, CCT 541 um) decided the default geometry input (README).  The
+sequence is read along the horizontal meridian, as the Corvis images it.
 
-    python validation/airpuff-cylinder/cylinder.py simulate CACHE R13   # (and R51) resumable, ~1 min a run
+    python validation/airpuff-cylinder/cylinder.py simulate CACHE R13   # (R51, R63) resumable, ~1 min a run
     python validation/airpuff-cylinder/cylinder.py report CACHE [ESTIMATOR]  # -> cylinder.json
 
 The runs are stored in CACHE (one .npz each, written atomically), so a killed study resumes.
@@ -29,6 +30,8 @@ HERE = Path(__file__).parent
 VARIANTS = {"R13": [("cyl 0", 0.0, 0.0), ("cyl 1 @ 0", 1.0, 0.0), ("cyl 2 @ 0", 2.0, 0.0),
                     ("cyl 3 @ 0", 3.0, 0.0), ("cyl 3 @ 90", 3.0, 90.0), ("own", None, None)],
             "R51": [("cyl 0", 0.0, 0.0), ("cyl 2 @ 0", 2.0, 0.0), ("cyl 2 @ 90", 2.0, 90.0),
+                    ("own", None, None)],
+            "R63": [("cyl 0", 0.0, 0.0), ("cyl 2 @ 0", 2.0, 0.0), ("cyl 2 @ 90", 2.0, 90.0),
                     ("own", None, None)]}
 MESH = {"element_size_mm": 1.0, "divisions": 2}
 
