@@ -562,7 +562,8 @@ def _bench_material(args):
     for estimator in (args.estimator or [None]):
         benchmark_material(estimator=estimator, train_set=args.train_set,
                            test_set=args.test_set, retrain=args.retrain,
-                           pairs=_tonometry_pairs(args))
+                           pairs=_tonometry_pairs(args), noise_um=args.noise_um,
+                           noise_seed=args.noise_seed)
     return 0
 
 
@@ -756,6 +757,10 @@ def build_parser():
                     " (default: the shipped ones)")
     mt.add_argument("--single-fidelity", action="store_true",
                     help="with --retrain: no pairs (the coarse-mesh ROM alone)")
+    mt.add_argument("--noise-um", type=float, default=0.0,
+                    help="add Gaussian noise of this SD [um] to every frame and position of the"
+                    " test sequences (default 0)")
+    mt.add_argument("--noise-seed", type=int, default=0, help="seed of that noise (default 0)")
     mt.set_defaults(func=_bench_material)
     ap = bsub.add_parser("airpuff", help="air puff: cost per run and the mesh / time-step"
                          " differences of the observables")

@@ -425,6 +425,72 @@ def test_shipped_estimator_on_the_shipped_example(capsys):
     assert json.loads(capsys.readouterr().out)["geometry"]["km_d"] == pytest.approx(43.8)
 
 
+def test_shape_check_tolerates_white_noise_not_a_foreign_shape():
+    """The POD shape check with measurement noise: the noise estimate recovers the SD of white
+    noise added to a simulated sequence; noise alone (10 um) is not flagged, a shape unlike the
+    training eyes' (the profile read 0.2 mm off the apex, an asymmetry rotationally symmetric
+    eyes lack) is, with or without the noise; on pure noise the excess has the chi-square SD sqrt(2 (n - r)) sigma^2
+    the margin assumes."""
+    from skcornea.tonometry.estimator import shape_check_excess
+    from skcornea.tonometry.material import FINER_TEST_SET_FILE
+    from skcornea.tonometry.rom import noise_sd_mm
+
+    est = load_estimator()
+    test = simset.load_compact_set(FINER_TEST_SET_FILE)
+    d, p = test.deformation_mm[0].astype(float), test.parameters[0]
+    rng = np.random.default_rng(4)
+    noisy = d + rng.normal(scale=0.010, size=d.shape)
+    residual = est.basis.reconstruct(est.basis.coefficients(noisy.ravel() / np.linalg.norm(
+        noisy))) * np.linalg.norm(noisy) - noisy.ravel()
+    assert noise_sd_mm(residual.reshape(d.shape)) == pytest.approx(0.010, rel=0.05)
+    assert noise_sd_mm(d) < 0.002  # the smooth sequence itself: its second differences
+
+    def flags(seq):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ExtrapolationWarning)
+            r = estimate_from_deformation(seq, test.times_ms, p[4], p[5], p[6], iop_mmhg=p[3],
+                                          estimator=est)
+        return r
+
+    clean, with_noise = flags(d), flags(noisy)
+    assert "sequence_shape" not in clean["extrapolating"] + with_noise["extrapolating"]
+    assert with_noise["noise_sd_um"] == pytest.approx(10.0, rel=0.05)
+    assert with_noise["pod_projection_error"] > 2 * est.max_projection_error  # the old check
+    x = est.positions_mm
+    off = np.array([np.interp(x - 0.2, x, row) for row in d])
+    assert "sequence_shape" in flags(off)["extrapolating"]
+    assert "sequence_shape" in flags(off + (noisy - d))["extrapolating"]
+    n, r = d.size, est.basis.rank
+    V = est.basis.modes
+    excess = []
+    for _ in range(400):
+        e = rng.normal(size=n)
+        res = e - V.T @ (V @ e)
+        excess.append(shape_check_excess(res, noise_sd_mm(res.reshape(d.shape)), r, 1.0, 0.0)
+                      + 4 * np.sqrt(2 * (n - r)) * noise_sd_mm(res.reshape(d.shape)) ** 2)
+    assert np.std(excess) == pytest.approx(np.sqrt(2 * (n - r)), rel=0.15)
+    assert abs(np.mean(excess)) < 0.25 * np.sqrt(2 * (n - r))
+
+
+def test_benchmark_with_measurement_noise():
+    """bench material's noise: none gives the noise-free figures, a seed repeats itself, and
+    20 um of noise makes the estimates worse, without shape flags."""
+    import io
+
+    from skcornea.tonometry.material import benchmark_material
+
+    kw = dict(stream=io.StringIO(), repeats=1)
+    clean = benchmark_material(**kw)
+    assert benchmark_material(noise_um=0.0, **kw)["mape_percent"] == clean["mape_percent"]
+    a = benchmark_material(noise_um=20.0, noise_seed=3, **kw)
+    assert benchmark_material(noise_um=20.0, noise_seed=3, **kw)["mape_percent"] == a[
+        "mape_percent"]
+    assert a["noise_um"] == 20.0 and "sequence_shape" not in a["extrapolation_flags_on_test_set"]
+    assert all(a["mape_percent"][n] > clean["mape_percent"][n] for n in a["mape_percent"])
+    with pytest.raises(ValueError, match="noise_um = -1.0: allowed 0 to 100 um"):
+        benchmark_material(noise_um=-1.0, **kw)
+
+
 def test_benchmark_on_the_shipped_sets():
     """The benchmark's plumbing on the shipped sets; its baseline recomputed by hand, and the
     estimator beats the uninformed guess on C10 and k2 (the figures are `bench material`'s)."""

@@ -43,7 +43,7 @@ import numpy as np
 
 from skcornea.tonometry.network import MLPEnsemble
 from skcornea.tonometry.rom import (Kriging, PODBasis, cross_validate_rom, decode, encode,
-                                    fit_rom, pod_basis)
+                                    fit_rom, noise_sd_mm, pod_basis)
 from skcornea.tonometry.simset import (GEOMETRY_NAMES, MATERIAL_NAMES, PARAMETER_NAMES,
                                        SamplingRanges, latin_hypercube)
 from skcornea.tonometry.wiop import ExtrapolationWarning
@@ -51,7 +51,7 @@ from skcornea.tonometry.wiop import ExtrapolationWarning
 __all__ = ["DEFAULT_POSITIONS_MM", "ESTIMATOR_FILE", "EstimatorOptions", "MaterialEstimator",
            "material_to_unit", "material_from_unit", "build_estimator", "load_estimator",
            "KeratometryInput", "CORVIS_MERIDIAN_DEG", "DEFAULT_KERATOMETRY", "geometry_of",
-           "estimate_from_deformation"]
+           "shape_check_excess", "estimate_from_deformation"]
 
 DEFAULT_POSITIONS_MM = np.linspace(-4.0, 4.0, 21)
 """Meridian positions of the sequences [mm]: 0.4 mm apart over the central 8 mm (the
@@ -510,6 +510,33 @@ def geometry_of(topography, keratometry=DEFAULT_KERATOMETRY):
     return power, topography.cct_um, topography.posterior_flat_radius_mm_resolved / ra
 
 
+def shape_check_excess(residual, noise_sd, rank, norm, max_projection_error):
+    r"""By how much a sequence's POD residual exceeds what the shape check allows [mm^2]
+    (> 0: flagged).
+
+    The check allows twice the simulation set's largest relative projection error
+    :math:`p_{max}` and, on top, the residual energy white noise of SD :math:`\sigma`
+    (:func:`~skcornea.tonometry.rom.noise_sd_mm`) leaves outside the r modes, with a margin of
+    four of its standard deviations:
+
+    .. math::
+
+        \|s - \hat s\|^2 - (n - r)\hat\sigma^2 > (2 p_{max} \|s\|)^2
+        + 4 \sqrt{2 (n - r)}\,\hat\sigma^2,
+
+    n the sequence's length.  [The residual of white noise is chi-square with n - r degrees
+    of freedom, of SD :math:`\sqrt{2(n-r)}\sigma^2`; with :math:`\hat\sigma` estimated from the
+    same residual the left side's SD on pure noise was 75 :math:`\sigma^2` against
+    :math:`\sqrt{2 (n - r)} = 76.5` (3000 draws, n = 2940, r = 12).]  With no noise it is the
+    check of the estimator's first versions, projection error > 2 :math:`p_{max}`.
+    """
+    res = np.asarray(residual, dtype=float).ravel()
+    dof = res.size - int(rank)
+    noise = noise_sd ** 2
+    return float(res @ res - dof * noise - (2.0 * max_projection_error * norm) ** 2
+                 - 4.0 * np.sqrt(2.0 * dof) * noise)
+
+
 def estimate_from_deformation(deformation_mm, times_ms, km_d, cct_um, posterior_ratio,
                               iop_mmhg=None, estimator=None, allow_extrapolation=False):
     """C10, k1, k2 with uncertainty from a deformation sequence on the estimator's positions.
@@ -535,7 +562,9 @@ def estimate_from_deformation(deformation_mm, times_ms, km_d, cct_um, posterior_
     dict
         ``c10_kpa``, ``k1_kpa``, ``k2`` (ensemble mean), ``*_std`` (the uncertainty of
         :meth:`MaterialEstimator.predict`), the IOP used and its
-        source, the time of maximum velocity, the POD projection error and ``extrapolating``
+        source, the time of maximum velocity, the POD projection error, the white noise's SD
+        estimated from the sequence (``noise_sd_um``, :func:`~skcornea.tonometry.rom.
+        noise_sd_mm` of the POD residual) and ``extrapolating``
         (the inputs outside the training ranges; each one also raised an
         :class:`~skcornea.tonometry.wiop.ExtrapolationWarning`).
     """
@@ -563,7 +592,13 @@ def estimate_from_deformation(deformation_mm, times_ms, km_d, cct_um, posterior_
                       ": extrapolating", ExtrapolationWarning, stacklevel=2)
     s = d.ravel()
     c = encode(est.basis, s)
-    proj = float(np.linalg.norm(decode(est.basis, c) - s) / np.linalg.norm(s))
+    residual = decode(est.basis, c) - s
+    norm = float(np.linalg.norm(s))
+    proj = float(np.linalg.norm(residual) / norm)
+    # the part of the residual beyond white measurement noise (shape_check_excess)
+    sigma = noise_sd_mm(residual.reshape(d.shape))
+    excess = shape_check_excess(residual, sigma, est.basis.rank, norm,
+                                est.max_projection_error)
     span = est.coef_max - est.coef_min
     out_c = np.flatnonzero((c < est.coef_min - 0.1 * span) | (c > est.coef_max + 0.1 * span))
     if len(out_c):
@@ -572,11 +607,12 @@ def estimate_from_deformation(deformation_mm, times_ms, km_d, cct_um, posterior_
                       " coefficients of the shape) lie beyond the simulation set's range"
                       " (by more than 10 % of it): extrapolating", ExtrapolationWarning,
                       stacklevel=2)
-    if proj > 2.0 * est.max_projection_error:
+    if excess > 0:
         extrapolating.append("sequence_shape")
         warnings.warn(f"the sequence's POD projection error {proj:.3g} exceeds twice the"
-                      f" simulation set's largest ({est.max_projection_error:.3g}): its shape is"
-                      " unlike the training sequences, extrapolating", ExtrapolationWarning,
+                      f" simulation set's largest ({est.max_projection_error:.3g}) by more than"
+                      f" its white noise ({1e3 * sigma:.2g} um) explains: its shape is unlike"
+                      " the training sequences, extrapolating", ExtrapolationWarning,
                       stacklevel=2)
     mean, std, _ = est.predict(c, [iop_mmhg, km_d, cct_um, posterior_ratio])
     out = {}
@@ -585,6 +621,7 @@ def estimate_from_deformation(deformation_mm, times_ms, km_d, cct_um, posterior_
         out[name + "_std"] = float(std[0, k])
     out.update({"iop_mmhg": float(iop_mmhg), "iop_source": source,
                 "time_max_velocity_ms": float(tmv), "pod_projection_error": proj,
+                "noise_sd_um": 1e3 * sigma,
                 "geometry": {"km_d": float(km_d), "cct_um": float(cct_um),
                              "posterior_ratio": float(posterior_ratio)},
                 "extrapolating": extrapolating})

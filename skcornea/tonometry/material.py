@@ -214,7 +214,7 @@ def train_material_estimator(train_set=None, out=None, options=None, progress=No
 
 
 def benchmark_material(estimator=None, train_set=None, test_set=None, retrain=False,
-                       stream=None, repeats=200, pairs=None):
+                       stream=None, repeats=200, pairs=None, noise_um=0.0, noise_seed=0):
     """Held-out ROM error and parameter MAPE on independent simulations; prints JSON.
 
     Besides the MAPE of the estimates, it prints that of a guess without information (the
@@ -241,13 +241,24 @@ def benchmark_material(estimator=None, train_set=None, test_set=None, retrain=Fa
         Repetitions of the per-eye inference timing.
     pairs : sequence of (coarse, fine), optional
         With ``retrain``: the paired sets of :func:`train_material_estimator`.
+    noise_um : float
+        Standard deviation [um] of Gaussian noise added, independently per frame and
+        position, to the test sequences before they are estimated (a stand-in for the edge
+        detection's error on a real film; 0: none).  The ROM's figures stay those of the
+        noise-free sequences.
+    noise_seed : int
+        Seed of that noise.
 
     Returns
     -------
     dict
     """
+    if not (np.isfinite(noise_um) and 0.0 <= noise_um <= 100.0):
+        raise ValueError(f"noise_um = {noise_um!r}: allowed 0 to 100 um")
     train = _load_sets(train_set or TRAIN_SET_FILES)
     test = _load_sets(FINER_TEST_SET_FILES if test_set is None else test_set)
+    measured = test.deformation_mm + np.random.default_rng(noise_seed).normal(
+        scale=1e-3 * noise_um, size=test.deformation_mm.shape)
     if retrain:
         est = train_material_estimator(train_set, options=None, pairs=pairs)
     elif estimator is None or isinstance(estimator, (str, Path)):
@@ -265,7 +276,7 @@ def benchmark_material(estimator=None, train_set=None, test_set=None, retrain=Fa
     idx_mat = [PARAMETER_NAMES.index(n) for n in MATERIAL_NAMES]
     truth = test.parameters[:, idx_mat]
     estimates, stds, flagged = [], [], {}
-    for p, d in zip(test.parameters, test.deformation_mm):
+    for p, d in zip(test.parameters, measured):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ExtrapolationWarning)
             r = estimate_from_deformation(d, test.times_ms, p[4], p[5], p[6], iop_mmhg=p[3],
@@ -328,6 +339,7 @@ def benchmark_material(estimator=None, train_set=None, test_set=None, retrain=Fa
            "training_seconds": est.info.get("training_seconds"),
            "rom_build_seconds": est.info.get("rom_seconds"),
            "retrained": bool(retrain),
+           "noise_um": float(noise_um),
            "iop_input": "the imposed IOP (Eq. (1) taken as exact)"}
     print(json.dumps(out, indent=2), file=stream or sys.stdout)
     return out

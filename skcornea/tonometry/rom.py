@@ -75,7 +75,7 @@ import numpy as np
 
 __all__ = ["PODBasis", "sequence_vector", "profile_deformation", "pod_basis",
            "polynomial_features", "log_unit_inputs", "ridge_regression", "KRIGING_NU",
-           "KRIGING_JITTER",
+           "KRIGING_JITTER", "noise_sd_mm",
            "Kriging", "fit_kriging", "SequenceROM", "encode", "decode", "fit_rom",
            "cross_validate_rom"]
 
@@ -157,6 +157,34 @@ def pod_basis(snapshots, energy=0.999, max_rank=None):
         r = min(r, int(max_rank))
     held = float(np.sum(sig[:r] ** 2) / total) if total > 0 else 1.0
     return PODBasis(mean=mean, modes=Vt[:r].copy(), singular_values=sig, energy=held)
+
+
+def noise_sd_mm(sequence_mm):
+    r"""Standard deviation of white measurement noise in a sequence, from its second
+    differences in time.
+
+    For independent noise of variance :math:`\sigma^2` on every frame and position,
+    :math:`\operatorname{Var}(e_{k+1} - 2 e_k + e_{k-1}) = 6\sigma^2`, so
+
+    .. math::
+
+        \hat\sigma^2 = \frac{1}{6}\,\big\langle (d_{k+1,j} - 2 d_{k,j} + d_{k-1,j})^2
+        \big\rangle_{k, j}.
+
+    A smooth signal adds its own second differences; applied to what the POD basis leaves of
+    a sequence (its residual) they are negligible: below 0.7 um on every training and test
+    simulation, whose residuals are smooth.
+
+    Parameters
+    ----------
+    sequence_mm : array_like (n_frames, n_x)
+        At least 3 frames.
+    """
+    d = np.asarray(sequence_mm, dtype=float)
+    if d.ndim != 2 or d.shape[0] < 3:
+        raise ValueError(f"sequence_mm must be (n_frames >= 3, n_x); got shape {d.shape}")
+    d2 = d[2:] - 2.0 * d[1:-1] + d[:-2]
+    return float(np.sqrt(np.mean(d2 ** 2) / 6.0))
 
 
 def profile_deformation(anterior_x_mm, anterior_z_mm, positions_mm):
