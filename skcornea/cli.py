@@ -26,7 +26,7 @@ or into ``--json FILE``::
                           [--workers N] [--json FILE]
     skcornea alpins cohort [COHORT_DIR] [--convention correction|appendix|both] [--json FILE]
     skcornea tonometry simulate-set --out DIR --n N [--chunk K] [--seed S]
-    skcornea tonometry train [--set FILE ...] [--out FILE] [--pairs COARSE FINE ... | --single-fidelity]
+    skcornea tonometry train [--set FILE ...] [--out FILE] [--pairs C F ... | --single-fidelity]
     skcornea material estimate SEQUENCE [--eye R13 | --km D --cct UM [--cylinder C --axis A]]
                                [--iop P]
     skcornea bench material [--test-set FILE ...] [--estimator FILE ...]

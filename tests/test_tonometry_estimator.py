@@ -429,8 +429,8 @@ def test_shape_check_tolerates_white_noise_not_a_foreign_shape():
     """The POD shape check with measurement noise: the noise estimate recovers the SD of white
     noise added to a simulated sequence; noise alone (10 um) is not flagged, a shape unlike the
     training eyes' (the profile read 0.2 mm off the apex, an asymmetry rotationally symmetric
-    eyes lack) is, with or without the noise; on pure noise the excess has the chi-square SD sqrt(2 (n - r)) sigma^2
-    the margin assumes."""
+    eyes lack) is, with or without the noise; on pure noise the excess has the chi-square SD
+    sqrt(2 (n - r)) sigma^2 the margin assumes."""
     from skcornea.tonometry.estimator import shape_check_excess
     from skcornea.tonometry.material import FINER_TEST_SET_FILE
     from skcornea.tonometry.rom import noise_sd_mm

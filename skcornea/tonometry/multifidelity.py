@@ -21,8 +21,8 @@ the degree and the penalty are chosen by leave-one-out cross-validation over the
 :func:`select_discrepancy`], optionally plus :math:`\kappa_\delta`, the kriging of the
 polynomial's residuals over the pairs (:func:`~skcornea.tonometry.rom.fit_kriging`; whether
 to add it is one more leave-one-out choice) [on the shipped estimator's 44 pairs of the first
-level, leave-one-out mean relative sequence error 0.91 % for the affine discrepancy, 0.38 %
-for a constant one with kriging; 0.26 % and 0.22 % on the second level].  The corrected ROM
+level, leave-one-out mean relative sequence error 0.94 % for the affine discrepancy, 0.43 %
+for a constant one with kriging; 0.33 % and 0.30 % on the second level].  The corrected ROM
 (:func:`corrected_rom`) predicts
 
 .. math::

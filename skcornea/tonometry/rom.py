@@ -58,10 +58,11 @@ Machine Learning*, MIT Press 2006, Eqs. (2.25), (2.30), (4.17); fitted by scikit
 ``GaussianProcessRegressor``, :func:`fit_kriging`).  [Choice: one process per component
 because their residuals differ in size and smoothness (one process for all of them, scaled
 per component, halved the error where per-component kriging quartered it: 5-fold
-cross-validation on the 144 training-mesh simulations of the shipped estimator, median
+cross-validation on 144 training-mesh simulations of the shipped estimator, in a basis of
+those alone, median
 relative sequence error 1.6 % (degree 2) -> 0.66 % (joint) -> 0.29 % (per component), both
 on a degree-1 trend); Matérn 5/2 rather than the squared exponential, which did worse than no
-kriging there (4.5 %).]  The trend's degree and penalty and whether to krige are chosen by
+kriging there (4.4 %).]  The trend's degree and penalty and whether to krige are chosen by
 cross-validation (:func:`cross_validate_rom`, ``EstimatorOptions.rom_kriging``).
 
 The error on simulations the ROM did not see is

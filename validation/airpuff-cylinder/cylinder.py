@@ -10,7 +10,7 @@ at 29.3 deg, CCT 506 um) repeats the check on a softer, thinner eye, and R63 (C1
 k2 736, 1.0 D at 170 deg, CCT 541 um) decided the default geometry input (README).  The
 sequence is read along the horizontal meridian, as the Corvis images it.
 
-    python validation/airpuff-cylinder/cylinder.py simulate CACHE R13   # (R51, R63) resumable, ~1 min a run
+    python validation/airpuff-cylinder/cylinder.py simulate CACHE R13   # (R51, R63) ~1 min a run
     python validation/airpuff-cylinder/cylinder.py report CACHE [ESTIMATOR]  # -> cylinder.json
 
 The runs are stored in CACHE (one .npz each, written atomically), so a killed study resumes.
