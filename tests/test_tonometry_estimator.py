@@ -433,15 +433,14 @@ def test_shape_check_tolerates_white_noise_not_a_foreign_shape():
     sqrt(2 (n - r)) sigma^2 the margin assumes."""
     from skcornea.tonometry.estimator import shape_check_excess
     from skcornea.tonometry.material import FINER_TEST_SET_FILE
-    from skcornea.tonometry.rom import noise_sd_mm
+    from skcornea.tonometry.rom import noise_sd_mm, projection_residual
 
     est = load_estimator()
     test = simset.load_compact_set(FINER_TEST_SET_FILE)
     d, p = test.deformation_mm[0].astype(float), test.parameters[0]
     rng = np.random.default_rng(4)
     noisy = d + rng.normal(scale=0.010, size=d.shape)
-    residual = est.basis.reconstruct(est.basis.coefficients(noisy.ravel() / np.linalg.norm(
-        noisy))) * np.linalg.norm(noisy) - noisy.ravel()
+    residual = projection_residual(est.basis, noisy.ravel())
     assert noise_sd_mm(residual.reshape(d.shape)) == pytest.approx(0.010, rel=0.05)
     assert noise_sd_mm(d) < 0.002  # the smooth sequence itself: its second differences
 

@@ -43,7 +43,8 @@ import numpy as np
 
 from skcornea.tonometry.network import MLPEnsemble
 from skcornea.tonometry.rom import (Kriging, PODBasis, cross_validate_rom, decode, encode,
-                                    fit_rom, noise_sd_mm, pod_basis)
+                                    fit_rom, noise_sd_mm, pod_basis, projection_error,
+                                    projection_residual)
 from skcornea.tonometry.simset import (GEOMETRY_NAMES, MATERIAL_NAMES, PARAMETER_NAMES,
                                        SamplingRanges, latin_hypercube)
 from skcornea.tonometry.wiop import ExtrapolationWarning
@@ -362,7 +363,7 @@ def build_estimator(parameters, snapshots, positions_mm, times_ms, options=None,
         f" {opts.cv_folds}-fold CV: relative sequence error median {np.median(cv_err):.4f},"
         f" max {cv_err.max():.4f}")
     C = rom.encode(S)
-    proj_err = rom.relative_error(P, S)[1]
+    proj_err = projection_error(basis, S)
     mf_info = None
     if levels:
         from skcornea.tonometry.multifidelity import corrected_rom, select_discrepancy
@@ -406,8 +407,8 @@ def build_estimator(parameters, snapshots, positions_mm, times_ms, options=None,
         C = np.vstack([C + sum(d(P) for d in discs)]
                       + [zf + sum(d(Pk) for d in discs[k + 1:])
                          for k, ((Pk, _, _), zf) in enumerate(zip(levels, fine_z))])
-        proj_err = np.concatenate([proj_err] + [rom.relative_error(Pk, Sf)[1]
-                                                for Pk, _, Sf in levels])
+        proj_err = np.concatenate([proj_err] + [projection_error(basis, Sf)
+                                                for _, _, Sf in levels])
         mf_info = {"n_pairs": int(sum(len(Pk) for Pk, _, _ in levels)), "levels": mf_levels}
 
     def rom_samples(n, seed):
@@ -592,7 +593,7 @@ def estimate_from_deformation(deformation_mm, times_ms, km_d, cct_um, posterior_
                       ": extrapolating", ExtrapolationWarning, stacklevel=2)
     s = d.ravel()
     c = encode(est.basis, s)
-    residual = decode(est.basis, c) - s
+    residual = projection_residual(est.basis, s)
     norm = float(np.linalg.norm(s))
     proj = float(np.linalg.norm(residual) / norm)
     # the part of the residual beyond white measurement noise (shape_check_excess)

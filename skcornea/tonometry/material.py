@@ -257,8 +257,10 @@ def benchmark_material(estimator=None, train_set=None, test_set=None, retrain=Fa
         raise ValueError(f"noise_um = {noise_um!r}: allowed 0 to 100 um")
     train = _load_sets(train_set or TRAIN_SET_FILES)
     test = _load_sets(FINER_TEST_SET_FILES if test_set is None else test_set)
-    measured = test.deformation_mm + np.random.default_rng(noise_seed).normal(
-        scale=1e-3 * noise_um, size=test.deformation_mm.shape)
+    measured = test.deformation_mm
+    if noise_um > 0:
+        measured = measured + np.random.default_rng(noise_seed).normal(
+            scale=1e-3 * noise_um, size=measured.shape)
     if retrain:
         est = train_material_estimator(train_set, options=None, pairs=pairs)
     elif estimator is None or isinstance(estimator, (str, Path)):

@@ -77,8 +77,8 @@ import numpy as np
 __all__ = ["PODBasis", "sequence_vector", "profile_deformation", "pod_basis",
            "polynomial_features", "log_unit_inputs", "ridge_regression", "KRIGING_NU",
            "KRIGING_JITTER", "noise_sd_mm",
-           "Kriging", "fit_kriging", "SequenceROM", "encode", "decode", "fit_rom",
-           "cross_validate_rom"]
+           "Kriging", "fit_kriging", "SequenceROM", "encode", "decode", "projection_residual",
+           "projection_error", "fit_rom", "cross_validate_rom"]
 
 
 @dataclass(frozen=True)
@@ -389,12 +389,11 @@ class SequenceROM:
 
     def relative_error(self, parameters, snapshots):
         """Per-sequence ||s_ROM - s|| / ||s||, and the same of the POD projection
-        decode(encode(s)) (the part of the error the basis alone makes)."""
+        decode(encode(s)) (the part of the error the basis alone makes,
+        :func:`projection_error`)."""
         S = np.atleast_2d(np.asarray(snapshots, dtype=float))
-        norm = np.linalg.norm(S, axis=1)
-        rom = np.linalg.norm(self.sequences(parameters) - S, axis=1) / norm
-        proj = np.linalg.norm(self.decode(self.encode(S)) - S, axis=1) / norm
-        return rom, proj
+        rom = np.linalg.norm(self.sequences(parameters) - S, axis=1) / np.linalg.norm(S, axis=1)
+        return rom, projection_error(self.basis, S)
 
 
 def log_unit_inputs(parameters, ranges):
@@ -445,6 +444,19 @@ def decode(basis, z):
     z = np.atleast_2d(z)
     s = np.exp(z[:, :1]) * basis.reconstruct(z[:, 1:])
     return s[0] if one else s
+
+
+def projection_residual(basis, snapshots):
+    """decode(encode(s)) - s of sequence vectors (m, n) or (n,): what the basis cannot
+    represent of them."""
+    S = np.asarray(snapshots, dtype=float)
+    return decode(basis, encode(basis, S)) - S
+
+
+def projection_error(basis, snapshots):
+    """||decode(encode(s)) - s|| / ||s|| per sequence vector (m, n) -> (m,)."""
+    S = np.atleast_2d(np.asarray(snapshots, dtype=float))
+    return np.linalg.norm(projection_residual(basis, S), axis=1) / np.linalg.norm(S, axis=1)
 
 
 def fit_rom(parameters, snapshots, positions_mm, n_frames, ranges=None, energy=0.99999,
@@ -532,6 +544,7 @@ def cross_validate_rom(parameters, snapshots, basis, degree, ridge, folds=5, see
         keep = np.setdiff1d(np.arange(len(P)), f)
         rom = fit_rom(P[keep], S[keep], positions, 1, ranges, degree=degree, ridge=ridge,
                       basis=basis, kriging=kriging, kriging_start=start)
-        res[f] = rom.representation(P[f]) - Z[f]
-        err[f] = rom.relative_error(P[f], S[f])[0]
+        z = rom.representation(P[f])
+        res[f] = z - Z[f]
+        err[f] = np.linalg.norm(decode(basis, z) - S[f], axis=1) / np.linalg.norm(S[f], axis=1)
     return res, err
