@@ -559,11 +559,14 @@ def _tonometry_pairs(args):
 def _bench_material(args):
     from skcornea.tonometry.material import benchmark_material
 
-    for estimator in (args.estimator or [None]):
-        benchmark_material(estimator=estimator, train_set=args.train_set,
-                           test_set=args.test_set, retrain=args.retrain,
-                           pairs=_tonometry_pairs(args), noise_um=args.noise_um,
-                           noise_seed=args.noise_seed)
+    out = [benchmark_material(estimator=estimator, train_set=args.train_set,
+                              test_set=args.test_set, retrain=args.retrain,
+                              pairs=_tonometry_pairs(args), noise_um=args.noise_um,
+                              noise_seed=args.noise_seed)
+           for estimator in (args.estimator or [None])]
+    if args.json:
+        with open(args.json, "w") as fh:
+            fh.write(json.dumps(out, indent=2) + "\n")
     return 0
 
 
@@ -653,8 +656,8 @@ def _add_tonometry_parser(sub):
     s.set_defaults(func=_tonometry_simulate_set)
     tr = tsub.add_parser("train", help="rebuild the material estimator (ROM + network ensemble)"
                          " from a simulation set, seeded",
-                         description="POD and polynomial ROM of the simulation set, a"
-                         " ROM-generated training set, and the torch MLP ensemble; writes the"
+                         description="POD ROM of the simulation set (polynomial trend, kriged"
+                         " residuals), its multi-fidelity correction, a ROM-generated training set, and the torch MLP ensemble; writes the"
                          " estimator file (default: the shipped one).")
     tr.add_argument("--set", action="append",
                     help="compact set file or set folder on the training mesh (repeatable:"
@@ -750,7 +753,7 @@ def build_parser():
                     help="compact training set (repeatable: pooled; default: the shipped ones)")
     mt.add_argument("--test-set", action="append",
                     help="compact test set (repeatable: pooled; default: the shipped ones on"
-                    " the estimator's finest level, 0.7 mm / 2 layers, 50 simulations)")
+                    " the estimator's finest level, 0.5 mm / 2 layers, 52 simulations)")
     mt.add_argument("--retrain", action="store_true", help="rebuild the estimator first")
     mt.add_argument("--pairs", nargs=2, action="append", metavar=("COARSE", "FINE"),
                     help="with --retrain: paired sets of the multi-fidelity correction"
@@ -761,6 +764,8 @@ def build_parser():
                     help="add Gaussian noise of this SD [um] to every frame and position of the"
                     " test sequences (default 0)")
     mt.add_argument("--noise-seed", type=int, default=0, help="seed of that noise (default 0)")
+    mt.add_argument("--json", help="also write the results to this file (a JSON list, one"
+                    " object per estimator)")
     mt.set_defaults(func=_bench_material)
     ap = bsub.add_parser("airpuff", help="air puff: cost per run and the mesh / time-step"
                          " differences of the observables")

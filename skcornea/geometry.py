@@ -18,7 +18,8 @@ Surfaces
 zone to the limbus), :class:`OffsetSurface` (parallel surface along the normal),
 :class:`TranslatedSurface`.  :func:`cornea_surfaces` assembles the model's pair from an eye's
 topography with an explicit epithelium option (:class:`EpitheliumHandling`).
-:func:`best_fit_sphere` fits a sphere to points (the paper's limbus boundary condition is radial
+:func:`summary_topography` reduces a map topography to summary values (biconic fits of both
+surfaces over a central zone).  :func:`best_fit_sphere` fits a sphere to points (the paper's limbus boundary condition is radial
 in the spherical system centred on the best-fit sphere of the cornea).
 """
 
@@ -58,6 +59,7 @@ __all__ = [
     "EpitheliumHandling",
     "CorneaSurfaces",
     "cornea_surfaces",
+    "summary_topography",
     "DEFAULT_EPITHELIUM_THICKNESS_UM",
 ]
 
@@ -789,3 +791,67 @@ def cornea_surfaces(
             "and asphericity"
         )
     return result
+
+
+def summary_topography(topography, zone_diameter_mm=3.0):
+    """The summary values of a topography: biconic fits of its two surfaces over a central zone.
+
+    A :class:`~skcornea.eye.SummaryTopography` is returned unchanged.  For a
+    :class:`~skcornea.eye.MapTopography` each measured surface (through its apex, as
+    :func:`cornea_surfaces` builds it, without epithelium handling) is sampled within the zone
+    (:func:`sample_surface`: 12 rings of 36 points) and fitted by
+    :func:`skcornea.optics.fit_biconic` (apical radii, axis, asphericities, apex and tilt free;
+    Janunts et al. 2015):
+
+    - keratometry: the anterior fit's K1 = 337.5 / R_flat, K2 = 337.5 / R_steep and flat axis;
+    - ``anterior_q``, ``posterior_q``: the mean of each fit's two asphericities;
+    - ``posterior_radius_mm``: the posterior fit's flat apical radius,
+      ``posterior_toricity_mm`` its flat minus steep radius, ``posterior_flat_axis_deg`` its
+      flat axis;
+    - ``cct_um`` and ``limbus_diameter_mm``: the map topography's.
+
+    This is what a consumer of summary values (e.g. the tonometry estimator,
+    :func:`skcornea.tonometry.estimator.geometry_of`) reads of a measured map; the maps'
+    higher-order shape beyond a biconic is not kept.
+
+    Parameters
+    ----------
+    topography : SummaryTopography or MapTopography
+    zone_diameter_mm : float
+        Diameter of the fitted central zone [mm], in (0, 8]; default 3 mm (the keratometric
+        zone of the paper's SimK, Sect. 2.5).  It must lie within both maps' trusted zones.
+
+    Returns
+    -------
+    SummaryTopography
+    """
+    if isinstance(topography, SummaryTopography):
+        return topography
+    if not isinstance(topography, MapTopography):
+        raise ValueError(f"summary_topography: topography = {topography!r} must be a "
+                         "SummaryTopography or a MapTopography")
+    d = float(zone_diameter_mm)
+    if not (np.isfinite(d) and 0.0 < d <= 8.0):
+        raise ValueError(f"summary_topography: zone_diameter_mm = {zone_diameter_mm!r} is "
+                         "outside the allowed range (0, 8] mm")
+    for label in ("anterior", "posterior"):
+        trusted = getattr(topography, label).trusted_diameter_mm
+        if d > trusted:
+            raise ValueError(f"summary_topography: zone_diameter_mm = {d:g} exceeds the "
+                             f"{label} map's trusted_diameter_mm = {trusted:g}")
+    surfaces = cornea_surfaces(topography, epithelium=EpitheliumHandling.NONE)
+    anterior = optics.fit_biconic(sample_surface(surfaces.anterior, 0.5 * d),
+                                  zone_diameter_mm=d)
+    points = sample_surface(surfaces.posterior, 0.5 * d)
+    points[:, 2] += surfaces.central_thickness_mm  # its apex at the origin, as fit_biconic expects
+    posterior = optics.fit_biconic(points, zone_diameter_mm=d)
+    return SummaryTopography(
+        keratometry=Keratometry(anterior.k1_d, anterior.k2_d, anterior.flat_axis_deg),
+        cct_um=topography.cct_um,
+        anterior_q=0.5 * (anterior.qx + anterior.qy),
+        posterior_radius_mm=posterior.rx_mm,
+        posterior_q=0.5 * (posterior.qx + posterior.qy),
+        posterior_toricity_mm=posterior.rx_mm - posterior.ry_mm,
+        posterior_flat_axis_deg=posterior.axis_deg,
+        limbus_diameter_mm=topography.limbus_diameter_mm,
+    )

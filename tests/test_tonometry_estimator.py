@@ -313,7 +313,7 @@ def test_geometry_input_of_a_toric_cornea(toy_estimator):
         geometry_of(topo, "steepest")
     p = latin_hypercube(1, seed=13)[0]
     seq = CorvisSequence(T_MS, DEFAULT_POSITIONS_MM, _world(p[None])[0], p[3], {}, "")
-    with pytest.warns(ExtrapolationWarning, match="cylinder_d = 3 D exceeds 0.75 D"):
+    with pytest.warns(ExtrapolationWarning, match="cylinder_d = 3 D exceeds 1 D"):
         a = estimate_material(seq, topo, estimator=toy_estimator, keratometry="imaged_meridian")
     with pytest.warns(ExtrapolationWarning, match="cylinder_d = 3 D"):
         b = estimate_material(seq, {"km_d": 44.0, "cct_um": 540.0, "posterior_radius_mm": 6.4,
@@ -410,16 +410,16 @@ def test_shipped_estimator_on_the_shipped_example(capsys):
     with pytest.warns(ExtrapolationWarning, match="cct_um = 400"):
         main(["material", "estimate", str(EXAMPLE_SEQUENCE_FILE), "--km", "44", "--cct", "400"])
     capsys.readouterr()
-    # a cylinder from the command line: the imaged meridian by default, warned above 0.75 D;
-    # Km on request, warned above 0 D
-    with pytest.warns(ExtrapolationWarning, match="cylinder_d = 2.5 D exceeds 0.75 D"):
+    # a cylinder from the command line: the imaged meridian by default, warned above 1 D;
+    # Km on request, warned above 0.25 D
+    with pytest.warns(ExtrapolationWarning, match="cylinder_d = 2.5 D exceeds 1 D"):
         main(["material", "estimate", str(EXAMPLE_SEQUENCE_FILE), "--km", "43.8", "--cct",
               "565", "--cylinder", "2.5", "--axis", "0"])
     toric = json.loads(capsys.readouterr().out)
     assert toric["extrapolating"] == ["cylinder_d"]
     assert toric["geometry"]["km_d"] == pytest.approx(42.55)  # K1 along the flat horizontal
     assert toric["geometry"]["keratometry"] == "imaged_meridian"
-    with pytest.warns(ExtrapolationWarning, match="cylinder_d = 0.5 D exceeds 0 D.*'mean'"):
+    with pytest.warns(ExtrapolationWarning, match="cylinder_d = 0.5 D exceeds 0.25 D.*'mean'"):
         main(["material", "estimate", str(EXAMPLE_SEQUENCE_FILE), "--km", "43.8", "--cct",
               "565", "--cylinder", "0.5", "--keratometry", "mean"])
     assert json.loads(capsys.readouterr().out)["geometry"]["km_d"] == pytest.approx(43.8)
@@ -432,11 +432,11 @@ def test_shape_check_tolerates_white_noise_not_a_foreign_shape():
     eyes lack) is, with or without the noise; on pure noise the excess has the chi-square SD
     sqrt(2 (n - r)) sigma^2 the margin assumes."""
     from skcornea.tonometry.estimator import shape_check_excess
-    from skcornea.tonometry.material import FINER_TEST_SET_FILE
+    from skcornea.tonometry.material import FINEST_TEST_SET_FILES
     from skcornea.tonometry.rom import noise_sd_mm, projection_residual
 
     est = load_estimator()
-    test = simset.load_compact_set(FINER_TEST_SET_FILE)
+    test = simset.load_compact_set(FINEST_TEST_SET_FILES[0])
     d, p = test.deformation_mm[0].astype(float), test.parameters[0]
     rng = np.random.default_rng(4)
     noisy = d + rng.normal(scale=0.010, size=d.shape)
@@ -495,12 +495,12 @@ def test_benchmark_on_the_shipped_sets():
     estimator beats the uninformed guess on C10 and k2 (the figures are `bench material`'s)."""
     import io
 
-    from skcornea.tonometry.material import FINER_TEST_SET_FILES, benchmark_material
+    from skcornea.tonometry.material import FINEST_TEST_SET_FILES, benchmark_material
 
     out = benchmark_material(stream=io.StringIO(), repeats=3)
-    test = simset.concat_compact_sets(simset.load_compact_set(p) for p in FINER_TEST_SET_FILES)
-    assert len(test.parameters) == 50 and test.meta["seed"] == [5, 7, 8]
-    assert out["test_mesh"] == {"element_size_mm": 0.7, "divisions": 2, "substeps": 1}
+    test = simset.concat_compact_sets(simset.load_compact_set(p) for p in FINEST_TEST_SET_FILES)
+    assert len(test.parameters) == 52 and test.meta["seed"] == [5, 7, 9]
+    assert out["test_mesh"] == {"element_size_mm": 0.5, "divisions": 2, "substeps": 1}
     assert out["fine_mesh"] == out["test_mesh"]
     c10, k1, k2 = test.parameters[:, 0], test.parameters[:, 1], test.parameters[:, 2]
     base = out["mape_percent_range_centre_baseline"]
@@ -513,17 +513,36 @@ def test_benchmark_on_the_shipped_sets():
     m = out["mape_percent"]
     assert m["c10_kpa"] < 0.5 * base["c10_kpa"] and m["k2"] < 0.75 * base["k2"]
     assert 0 < out["rom"]["held_out_relative_error_median"] < 0.1
+    assert all(abs(out["mean_signed_error_percent"][n]) <= m[n] + 0.01 for n in m)
+    # the pair sets the estimator names are found in a fresh checkout by their names
+    from skcornea.tonometry.material import generation_seconds
+
+    assert out["generation_hours"] == generation_seconds()["total_hours"]
+
+
+def test_bench_material_cli_writes_json(tmp_path, capsys):
+    from skcornea.cli import main
+    from skcornea.tonometry.material import TEST_SET_FILE
+
+    path = tmp_path / "b.json"
+    assert main(["bench", "material", "--test-set", str(TEST_SET_FILE), "--json",
+                 str(path)]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    written = json.loads(path.read_text())
+    assert isinstance(written, list) and len(written) == 1
+    assert written[0]["mape_percent"] == printed["mape_percent"]
+    assert written[0]["test_seed"] == 2 and written[0]["n_test_simulations"] == 25
 
 
 def test_shipped_estimator_is_corrected_to_the_fine_mesh():
     """The shipped estimator is the multi-fidelity one, corrected in two levels (coarse training
-    set -> the 1.0 mm / 2-layer mesh -> the 0.7 mm / 2-layer mesh): its shape check accepts the
+    set -> the 1.0 mm / 2-layer mesh -> the 0.5 mm / 2-layer mesh): its shape check accepts the
     finest level's test sequences (the coarse-only estimator flagged every 1.0 mm one), and its
     corrected ROM is nearer them than the 1.0 mm ones and those nearer than the training mesh's
     test sequences."""
     import io
 
-    from skcornea.tonometry.material import (FINE_TEST_SET_FILE, FINER_TEST_SET_FILE,
+    from skcornea.tonometry.material import (FINE_TEST_SET_FILE, FINEST_TEST_SET_FILES,
                                              PAIR_SET_FILES, TEST_SET_FILE,
                                              benchmark_material, load_pairs)
 
@@ -532,38 +551,48 @@ def test_shipped_estimator_is_corrected_to_the_fine_mesh():
     levels, meshes = load_pairs(PAIR_SET_FILES)
     assert mf["n_pairs"] == sum(len(lv[0]) for lv in levels) and mf["meshes"] == meshes
     assert mf["fine_mesh"] == meshes[-1] and len(mf["levels"]) == len(levels) == 2
-    assert [m["element_size_mm"] for m in meshes] == [1.5, 1.0, 0.7]
+    assert [m["element_size_mm"] for m in meshes] == [1.5, 1.0, 0.5]
     out = {name: benchmark_material(test_set=path, stream=io.StringIO(), repeats=1)
-           for name, path in (("0.7", FINER_TEST_SET_FILE), ("1.0", FINE_TEST_SET_FILE),
+           for name, path in (("0.5", FINEST_TEST_SET_FILES[0]), ("1.0", FINE_TEST_SET_FILE),
                               ("1.5", TEST_SET_FILE))}
-    assert out["0.7"]["extrapolation_flags_on_test_set"].get("sequence_shape", 0) <= 2
-    rom = [out[k]["rom"]["held_out_relative_error_median"] for k in ("0.7", "1.0", "1.5")]
+    assert out["0.5"]["extrapolation_flags_on_test_set"].get("sequence_shape", 0) <= 2
+    rom = [out[k]["rom"]["held_out_relative_error_median"] for k in ("0.5", "1.0", "1.5")]
     assert rom[0] < rom[1] < rom[2]
 
 
 def test_shipped_sets_are_distinct_designs_and_the_third_level_chains():
     """The training sets (seeds 1, 11, 12), the pair designs (3, 4, 6) and the test designs
-    (2, 5, 7, 8) share no sampled point; the third level's 0.5:2 runs are the first 8 of the
-    seed-4 and seed-6 pair designs and chain after the shipped levels."""
-    from skcornea.tonometry.material import (FINE_TEST_SET_FILES, PAIR_SET_FILES, TEST_SET_FILE,
-                                             THIRD_LEVEL_PAIR_SET_FILES, TRAIN_SET_FILES,
-                                             load_pairs)
+    (2, 5, 7, 8, 9) share no sampled point; the 0.5:2 runs of the shipped second level are the
+    first 8 of the seed-4 and seed-6 pair designs, and the previous chain's 0.7:2 level with
+    the same runs as a third level chains as well."""
+    from skcornea.tonometry.material import (FINE_TEST_SET_FILES, FINEST_TEST_SET_FILES,
+                                             PAIR_SET_FILES, PAIR_SET_FILES_TO_07,
+                                             TEST_SET_FILE, THIRD_LEVEL_PAIR_SET_FILES,
+                                             TRAIN_SET_FILES, load_pairs)
 
     train = [simset.load_compact_set(p) for p in TRAIN_SET_FILES]
     assert [t.meta["seed"] for t in train] == [1, 11, 12]
     assert all(t.meta["options"] == train[0].meta["options"] for t in train)
     others = [simset.load_compact_set(p) for pair in PAIR_SET_FILES for p in pair]
-    others += [simset.load_compact_set(p) for p in (TEST_SET_FILE,) + FINE_TEST_SET_FILES]
+    others += [simset.load_compact_set(p) for p in
+               (TEST_SET_FILE,) + FINE_TEST_SET_FILES + FINEST_TEST_SET_FILES]
     rows = {tuple(r) for t in train for r in t.parameters}
     assert len(rows) == 300
     assert not rows & {tuple(r) for o in others for r in o.parameters}
-    levels, meshes = load_pairs(PAIR_SET_FILES + THIRD_LEVEL_PAIR_SET_FILES)
+    assert [t.meta["seed"] for t in map(simset.load_compact_set, FINEST_TEST_SET_FILES)] == [
+        5, 7, 9]
+    levels, meshes = load_pairs(PAIR_SET_FILES)
+    assert [m["element_size_mm"] for m in meshes] == [1.5, 1.0, 0.5]
+    assert [len(lv[0]) for lv in levels] == [44, 16]
+    levels, meshes = load_pairs(PAIR_SET_FILES_TO_07 + THIRD_LEVEL_PAIR_SET_FILES)
     assert [m["element_size_mm"] for m in meshes] == [1.5, 1.0, 0.7, 0.5]
-    assert len(levels[2][0]) == 16
-    for fine07, fine05 in THIRD_LEVEL_PAIR_SET_FILES:
+    assert [len(lv[0]) for lv in levels] == [44, 44, 16]
+    for (fine07, fine05), (fine10, shipped05) in zip(THIRD_LEVEL_PAIR_SET_FILES,
+                                                     PAIR_SET_FILES[3:]):
         a, b = simset.load_compact_set(fine07), simset.load_compact_set(fine05)
-        assert list(b.indices) == list(range(8))
+        assert fine05 == shipped05 and list(b.indices) == list(range(8))
         assert np.array_equal(b.parameters, a.parameters[:8])
+        assert np.array_equal(b.parameters, simset.load_compact_set(fine10).parameters[:8])
 
 
 @pytest.mark.slow
@@ -603,7 +632,8 @@ def test_committed_cylinder_study_is_recomputed(tmp_path, capsys):
     tolerance is the largest cylinder (in 0.25 D steps) at which the largest per-dioptre bias
     of C10 and of k2 stays under half the estimator's RMS error on its test sets; the default
     input is the one with the larger tolerance on R63 alone (the rule fixed before R63 was
-    simulated), although session 6's rule on R51 (which kept Km then) still fails."""
+    simulated) and on all three eyes (session 8's), although session 6's rule on R51 (which
+    kept Km then) still fails."""
     import importlib.util
     import io
     from pathlib import Path
@@ -648,17 +678,110 @@ def test_committed_cylinder_study_is_recomputed(tmp_path, capsys):
     tol63 = {c: tolerance(per_dioptre(c, r63)) for c in ("mean", "imaged_meridian")}
     print("tolerance on R63 alone [D]:", tol63)
     assert DEFAULT_KERATOMETRY.value == max(tol63, key=tol63.get)
+    # session 8's rule for the chain that skips 0.7:2 (written before its cylinder figures):
+    # the input with the larger tolerance on all three eyes, the imaged meridian on a tie
+    larger = max(CYLINDER_TOLERANCE_D.values())
+    assert DEFAULT_KERATOMETRY.value == ("imaged_meridian"
+                                         if CYLINDER_TOLERANCE_D["imaged_meridian"] == larger
+                                         else "mean")
 
 
 def test_finest_check_sets_are_the_test_designs_one_level_finer():
-    """FINEST_CHECK_SET_FILES: the first 8 runs of the seed-5 and seed-7 0.7:2 test designs,
-    on 0.5:2 (same sampled variables), so that their estimates compare pairwise."""
-    from skcornea.tonometry.material import FINER_TEST_SET_FILES, FINEST_CHECK_SET_FILES
+    """FINEST_TEST_SET_FILES: the seed-5 and seed-7 0.7:2 test designs on 0.5:2 (same sampled
+    variables, so that their estimates compare pairwise) and a seed-9 design;
+    FINEST_CHECK_SET_FILES are the first 8 runs of the first two."""
+    from skcornea.tonometry.material import (FINER_TEST_SET_FILES, FINEST_CHECK_SET_FILES,
+                                             FINEST_TEST_SET_FILES)
 
-    for fine05, fine07 in zip(FINEST_CHECK_SET_FILES, FINER_TEST_SET_FILES[:2]):
+    for fine05, fine07 in zip(FINEST_TEST_SET_FILES, FINER_TEST_SET_FILES[:2]):
         a, b = simset.load_compact_set(fine05), simset.load_compact_set(fine07)
         assert a.meta["options"] == {"element_size_mm": 0.5, "divisions": 2, "substeps": 1}
         assert (a.meta["seed"], a.meta["n"]) == (b.meta["seed"], b.meta["n"])
+        assert list(a.indices) == list(range(20)) and not a.meta["failed"]
+        assert np.array_equal(a.parameters, b.parameters)
+        assert not np.allclose(a.snapshots, b.snapshots, rtol=1e-3)
+    for check, full in zip(FINEST_CHECK_SET_FILES, FINEST_TEST_SET_FILES):
+        a, b = simset.load_compact_set(check), simset.load_compact_set(full)
         assert list(a.indices) == list(range(8))
-        assert np.array_equal(a.parameters, b.parameters[:8])
-        assert not np.allclose(a.snapshots, b.snapshots[:8], rtol=1e-3)
+        assert np.array_equal(a.deformation_mm, b.deformation_mm[:8])
+    s9 = simset.load_compact_set(FINEST_TEST_SET_FILES[2])
+    assert (s9.meta["seed"], len(s9.parameters)) == (9, 12)
+
+
+def test_generation_seconds_counts_each_set_once(tmp_path):
+    """generation_seconds sums the per-run seconds the sets stored, each file once; the
+    shipped estimator's sets stay within the issue's 3 h; a set without its timings is an
+    error naming the file."""
+    from skcornea.tonometry.material import (PAIR_SET_FILES, TRAIN_SET_FILES,
+                                             generation_seconds)
+
+    train_only = generation_seconds(pairs=())
+    by_hand = sum(sum(simset.load_compact_set(p).meta["seconds"]) for p in TRAIN_SET_FILES)
+    assert train_only["total_seconds"] == pytest.approx(by_hand, abs=0.1)
+    assert len(train_only["files"]) == 3
+    shipped = generation_seconds()
+    assert generation_seconds(pairs=PAIR_SET_FILES + PAIR_SET_FILES) == shipped
+    n_files = len({str(p) for pr in PAIR_SET_FILES for p in pr}) + 3
+    assert len(shipped["files"]) == n_files
+    assert train_only["total_seconds"] < shipped["total_seconds"] < 3 * 3600
+    print("generation of the shipped sets [h]:", shipped["total_hours"])
+    with np.load(TRAIN_SET_FILES[0]) as z:
+        arrays = dict(z)
+    meta = json.loads(str(arrays["meta"]))
+    del meta["seconds"]
+    arrays["meta"] = json.dumps(meta)
+    np.savez_compressed(tmp_path / "untimed.npz", **arrays)
+    with pytest.raises(ValueError, match="untimed.npz: the set stores no per-run seconds"):
+        generation_seconds(tmp_path / "untimed.npz", pairs=())
+
+
+def _zernike_map(surface, radius_mm=4.0, n_max=8):
+    """ZernikeCoefficients of a surface, fitted to its points through its apex."""
+    from skcornea.eye import ZernikeCoefficients
+    from skcornea.geometry import sample_surface
+    from skcornea.optics import fit_zernike
+
+    pts = sample_surface(surface, radius_mm, n_rings=24, n_per_ring=72)
+    pts[:, 2] -= surface(0.0, 0.0)
+    fit = fit_zernike(pts, radius_mm, n_max=n_max)
+    return ZernikeCoefficients(tuple(1e3 * fit.coefficients_mm), radius_mm)
+
+
+def test_map_topography_is_read_through_its_central_biconic_fits(toy_estimator):
+    """A MapTopography whose Zernike maps are those of known toric conics gives back their
+    K1, K2, axis, asphericities and posterior radii (summary_topography), and the estimator
+    reads it as it reads the summary values; a zone beyond the maps' trusted zone is refused."""
+    from skcornea.eye import Keratometry, MapTopography, SummaryTopography
+    from skcornea.geometry import BiconicSurface, biconic_from_keratometry, summary_topography
+    from skcornea.tonometry.material import estimate_material
+
+    k = Keratometry(43.0, 45.0, 30.0)
+    anterior = biconic_from_keratometry(k, -0.18)
+    posterior = BiconicSurface(6.40, 6.20, 30.0, -0.38, -0.38)
+    topo = MapTopography(_zernike_map(anterior), _zernike_map(posterior), cct_um=540.0)
+    s = summary_topography(topo)
+    assert (s.keratometry.k1_d, s.keratometry.k2_d) == pytest.approx((43.0, 45.0), abs=0.01)
+    assert s.keratometry.flat_axis_deg == pytest.approx(30.0, abs=0.1)
+    assert (s.anterior_q, s.posterior_q) == pytest.approx((-0.18, -0.38), abs=0.02)
+    assert s.posterior_radius_mm == pytest.approx(6.40, abs=0.005)
+    assert s.posterior_toricity_mm == pytest.approx(0.20, abs=0.005)
+    assert s.posterior_flat_axis_deg == pytest.approx(30.0, abs=0.5)
+    assert s.cct_um == 540.0 and summary_topography(s) is s
+    p = latin_hypercube(1, seed=13)[0]
+    seq = CorvisSequence(T_MS, DEFAULT_POSITIONS_MM, _world(p[None])[0], p[3], {}, "")
+    exact = SummaryTopography(k, 540.0, posterior_radius_mm=6.40)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ExtrapolationWarning)  # 2 D of cylinder
+        a = estimate_material(seq, topo, estimator=toy_estimator)
+        b = estimate_material(seq, exact, estimator=toy_estimator)
+    assert a["extrapolating"] == b["extrapolating"] == ["cylinder_d"]
+    assert a["geometry"]["km_d"] == pytest.approx(b["geometry"]["km_d"], abs=0.01)
+    assert a["geometry"]["posterior_ratio"] == pytest.approx(b["geometry"]["posterior_ratio"],
+                                                             abs=1e-3)
+    assert a["c10_kpa"] == pytest.approx(b["c10_kpa"], rel=1e-3)
+    with pytest.raises(ValueError, match="zone_diameter_mm = 7 exceeds the posterior map's"
+                       " trusted_diameter_mm = 6"):
+        summary_topography(MapTopography(topo.anterior, _zernike_map(posterior, 3.0), 540.0),
+                           zone_diameter_mm=7.0)
+    with pytest.raises(ValueError, match=r"zone_diameter_mm = 0.0 is outside the allowed range"):
+        summary_topography(topo, zone_diameter_mm=0.0)

@@ -98,9 +98,9 @@ print("extrapolating:", thin["extrapolating"], "--", caught[0].message)
 # A toric cornea
 # --------------
 # The training eyes have no cylinder.  The geometry input of a toric cornea is by default the
-# power of the horizontal meridian the Corvis images; above 0.75 D of anterior cylinder the
+# power of the horizontal meridian the Corvis images; above 1 D of anterior cylinder the
 # estimate is flagged too: in the package's cylinder study a dioptre then moves the shipped
-# estimator's k2 by up to 2.9 % and C10 by up to 2.4 % (with Km as input, k2 by up to 24 %;
+# estimator's k2 by up to 4.0 % and C10 by up to 1.4 % (with Km as input, k2 by up to 11.5 %;
 # :doc:`/tonometry`, "A cylinder the training eyes lack").
 with warnings.catch_warnings(record=True) as caught:
     warnings.simplefilter("always", ExtrapolationWarning)

@@ -55,13 +55,13 @@ FRAME_RATE_TOLERANCE = 0.005
 EXAMPLE_SEQUENCE_FILE = Path(__file__).parent / "data" / "corvis_example.json"
 """A synthetic sequence: R13's Km and CCT (43.8 D, 565 um), Rp/Ra 0.81, C10 = 60 kPa, k1 = 110 kPa,
 k2 = 500, IOP 15 mmHg, simulated on the finest level of the shipped multi-fidelity estimator
-(0.7 mm, 2 stromal layers); the parameters are in its ``truth`` block (ignored by the reader).
+(0.5 mm, 2 stromal layers); the parameters are in its ``truth`` block (ignored by the reader).
 Made by::
 
     from skcornea.tonometry.simset import SimulationSetOptions, sample_eye
     from skcornea.tonometry.airpuff import simulate_airpuff
     eye = sample_eye([60.0, 110.0, 500.0, 15.0, 43.8, 565.0, 0.81])  # R13: Km 43.8 D, CCT 565 um
-    o = SimulationSetOptions(element_size_mm=0.7, divisions=2)
+    o = SimulationSetOptions(element_size_mm=0.5, divisions=2)
     r = simulate_airpuff(eye, o.model_options(), None, o.airpuff_options())
     seq = sequence_from_result(r, iop_mmhg=15.0, topography={"km_d": 43.8, "cct_um": 565.0,
                                "posterior_radius_mm": 0.81 * 337.5 / 43.8}, note="...")

@@ -488,12 +488,14 @@ imaged meridian failed on C10 with that session's estimator (and fails again wit
 
 
 def geometry_of(topography, keratometry=DEFAULT_KERATOMETRY):
-    r"""(K [D], CCT [um], Rp/Ra) of a :class:`skcornea.eye.SummaryTopography`: the estimator's
-    geometry inputs.
+    r"""(K [D], CCT [um], Rp/Ra) of a topography: the estimator's geometry inputs.
 
     Parameters
     ----------
-    topography : skcornea.eye.SummaryTopography
+    topography : skcornea.eye.SummaryTopography or skcornea.eye.MapTopography
+        A map topography (elevation grids or Zernike coefficients of both surfaces) is read
+        through its biconic fits over the central 3 mm
+        (:func:`skcornea.geometry.summary_topography`).
     keratometry : KeratometryInput or str
         ``"imaged_meridian"`` (default, :data:`DEFAULT_KERATOMETRY`): the anterior power of
         the horizontal meridian, :math:`K(0) = K_1 + (K_2 - K_1)\sin^2(0 - \alpha_{flat})`,
@@ -503,8 +505,10 @@ def geometry_of(topography, keratometry=DEFAULT_KERATOMETRY):
         (``docs/tonometry.rst``, "A cylinder the training eyes lack").
     """
     from skcornea import units
+    from skcornea.geometry import summary_topography
 
     choice = KeratometryInput(keratometry)
+    topography = summary_topography(topography)
     k = topography.keratometry
     power = k.km_d if choice is KeratometryInput.MEAN else k.meridian_power_d(CORVIS_MERIDIAN_DEG)
     ra = units.power_d_to_radius_mm(power)

@@ -5,7 +5,7 @@ r"""Workflows of the material estimator: train it, benchmark it, apply it to a C
   coarse/fine sets (:data:`PAIR_SET_FILES`), reproducible from the seed of
   :class:`~skcornea.tonometry.estimator.EstimatorOptions`; ``skcornea tonometry train``.
 - :func:`benchmark_material`: on independent simulated test sets (default
-  :data:`FINER_TEST_SET_FILES`, other Latin-hypercube seeds on the finest mesh, used neither for
+  :data:`FINEST_TEST_SET_FILES`, other Latin-hypercube seeds on the finest mesh, used neither for
   the ROM nor for the network): the ROM's held-out sequence error, the MAPE of C10, k1, k2
   (targets of issue 8: 8 %, 30 %, 25 %), the inference time per eye; ``skcornea bench
   material``.
@@ -29,9 +29,10 @@ from skcornea.tonometry.simset import (MATERIAL_NAMES, PARAMETER_NAMES, concat_c
 from skcornea.tonometry.wiop import ExtrapolationWarning
 
 __all__ = ["TRAIN_SET_FILE", "TRAIN_SET_FILES", "TEST_SET_FILE", "MESH_CHECK_FILES",
-           "PAIR_SET_FILES", "THIRD_LEVEL_PAIR_SET_FILES",
+           "PAIR_SET_FILES", "PAIR_SET_FILES_TO_07", "THIRD_LEVEL_PAIR_SET_FILES",
            "FINE_TEST_SET_FILE", "FINE_TEST_SET_FILES", "FINER_TEST_SET_FILE",
-           "FINER_TEST_SET_FILES", "FINEST_CHECK_SET_FILES", "load_pairs",
+           "FINER_TEST_SET_FILES", "FINEST_CHECK_SET_FILES", "FINEST_TEST_SET_FILES",
+           "load_pairs", "generation_seconds",
            "CYLINDER_BIAS_PERCENT_PER_D", "CYLINDER_TOLERANCE_D",
            "train_material_estimator",
            "benchmark_material", "estimate_material", "mape"]
@@ -51,25 +52,34 @@ MESH_CHECK_FILES = (_DATA / "airpuff_set_meshcheck_coarse.npz",
 """The same 12 samples (``--n 12 --seed 3``) on the training mesh and on the 1.0 mm / 2-layer
 mesh (``--element-size 1.0 --divisions 2``): ``skcornea bench material --test-set`` on each
 shows the parameter error the training mesh causes; the first pair of :data:`PAIR_SET_FILES`."""
-PAIR_SET_FILES = (MESH_CHECK_FILES,
-                  (_DATA / "airpuff_set_pairs4_coarse.npz", _DATA / "airpuff_set_pairs4_fine.npz"),
-                  (_DATA / "airpuff_set_pairs6_coarse.npz", _DATA / "airpuff_set_pairs6_fine.npz"),
-                  (MESH_CHECK_FILES[1], _DATA / "airpuff_set_pairs3_fine07.npz"),
-                  (_DATA / "airpuff_set_pairs4_fine.npz", _DATA / "airpuff_set_pairs4_fine07.npz"),
-                  (_DATA / "airpuff_set_pairs6_fine.npz", _DATA / "airpuff_set_pairs6_fine07.npz"))
+_FIRST_LEVEL_PAIR_SET_FILES = (
+    MESH_CHECK_FILES,
+    (_DATA / "airpuff_set_pairs4_coarse.npz", _DATA / "airpuff_set_pairs4_fine.npz"),
+    (_DATA / "airpuff_set_pairs6_coarse.npz", _DATA / "airpuff_set_pairs6_fine.npz"))
+PAIR_SET_FILES = _FIRST_LEVEL_PAIR_SET_FILES + (
+    (_DATA / "airpuff_set_pairs4_fine.npz", _DATA / "airpuff_set_pairs4_fine05.npz"),
+    (_DATA / "airpuff_set_pairs6_fine.npz", _DATA / "airpuff_set_pairs6_fine05.npz"))
 """The paired sets of the shipped multi-fidelity estimator, two levels
-(:func:`load_pairs`): ``--n 12 --seed 3``, ``--n 16 --seed 4`` and ``--n 16 --seed 6`` on the
-training mesh and on the 1.0 mm / 2-layer mesh (44 pairs), and the same designs on the
-1.0 mm / 2-layer and the 0.7 mm / 2-layer mesh."""
+(:func:`load_pairs`), 1.5:1 -> 1.0:2 -> 0.5:2: ``--n 12 --seed 3``, ``--n 16 --seed 4`` and
+``--n 16 --seed 6`` on the training mesh and on the 1.0 mm / 2-layer mesh (44 pairs), then the
+first 8 runs of the seed-4 and seed-6 designs on the 1.0 mm / 2-layer and the 0.5 mm / 2-layer
+mesh (``--element-size 0.5 --divisions 2 --chunk 8``; 16 pairs).  The second level skips
+0.7 mm: that chain was chosen on 0.5:2 runs neither had seen (``docs/tonometry.rst``)."""
+PAIR_SET_FILES_TO_07 = _FIRST_LEVEL_PAIR_SET_FILES + (
+    (MESH_CHECK_FILES[1], _DATA / "airpuff_set_pairs3_fine07.npz"),
+    (_DATA / "airpuff_set_pairs4_fine.npz", _DATA / "airpuff_set_pairs4_fine07.npz"),
+    (_DATA / "airpuff_set_pairs6_fine.npz", _DATA / "airpuff_set_pairs6_fine07.npz"))
+"""The pairs of the previous shipped estimator (session 7), 1.5:1 -> 1.0:2 -> 0.7:2: the
+first level of :data:`PAIR_SET_FILES`, then the seed-3, -4 and -6 designs on the 1.0 mm and
+the 0.7 mm / 2-layer mesh (44 pairs)."""
 THIRD_LEVEL_PAIR_SET_FILES = (
     (_DATA / "airpuff_set_pairs4_fine07.npz", _DATA / "airpuff_set_pairs4_fine05.npz"),
     (_DATA / "airpuff_set_pairs6_fine07.npz", _DATA / "airpuff_set_pairs6_fine05.npz"))
-"""A third correction level, 0.7 mm / 2 layers -> 0.5 mm / 2 layers: the first 8 runs of the
-seed-4 and seed-6 pair designs on 0.5:2 (``--element-size 0.5 --divisions 2 --chunk 8``),
-paired with the same runs on 0.7:2 (16 pairs).  Not in the shipped estimator: with them its
-generation would take 3.7 h, over the issue's 3 h (``docs/tonometry.rst``, "One level
-finer"); ``skcornea tonometry train --pairs`` with :data:`PAIR_SET_FILES` and these builds the
-three-level estimator."""
+"""A third correction level after :data:`PAIR_SET_FILES_TO_07`, 0.7 mm / 2 layers -> 0.5 mm /
+2 layers: the 0.5:2 runs of :data:`PAIR_SET_FILES` paired with the same runs on 0.7:2 (16
+pairs).  Not shipped: with them the generation would take 3.7 h, over the issue's 3 h
+(``docs/tonometry.rst``); ``skcornea tonometry train --pairs`` with
+:data:`PAIR_SET_FILES_TO_07` and these builds that three-level estimator."""
 FINE_TEST_SET_FILE = _DATA / "airpuff_set_test_fine.npz"
 """The independent test set on the 1.0 mm / 2-layer mesh (``--n 20 --seed 5 --element-size
 1.0 --divisions 2``; used for nothing else): the first of :data:`FINE_TEST_SET_FILES`."""
@@ -83,13 +93,20 @@ FINER_TEST_SET_FILE = _DATA / "airpuff_set_test_fine07.npz"
 FINER_TEST_SET_FILES = (FINER_TEST_SET_FILE, _DATA / "airpuff_set_test_fine07_s7.npz",
                         _DATA / "airpuff_set_test_fine07_s8.npz")
 """The pooled independent test sets on the 0.7 mm / 2-layer mesh, the finest level of the
-shipped estimator and the default of ``skcornea bench material``: the designs of
-:data:`FINE_TEST_SET_FILES` (50 simulations; used for nothing else)."""
+previous shipped estimator: the designs of :data:`FINE_TEST_SET_FILES` (50 simulations; used
+for no fit)."""
 FINEST_CHECK_SET_FILES = (_DATA / "airpuff_set_test_fine05_s5.npz",
                           _DATA / "airpuff_set_test_fine05_s7.npz")
-"""The first 8 runs of the seed-5 and seed-7 test designs on the 0.5 mm / 2-layer mesh, one
-level finer than the shipped estimator (``--element-size 0.5 --divisions 2 --chunk 8``): a
-check of the bias its finest level leaves (``docs/tonometry.rst``); used for nothing else."""
+"""The first 8 runs of the seed-5 and seed-7 test designs on the 0.5 mm / 2-layer mesh
+(``--element-size 0.5 --divisions 2 --chunk 8``): the check on which session 7 decided
+between its candidates (``docs/tonometry.rst``); part of :data:`FINEST_TEST_SET_FILES`."""
+FINEST_TEST_SET_FILES = (_DATA / "airpuff_set_test05_s5.npz", _DATA / "airpuff_set_test05_s7.npz",
+                         _DATA / "airpuff_set_test05_s9.npz")
+"""The pooled independent test sets on the 0.5 mm / 2-layer mesh, the finest level of the
+shipped estimator and the default of ``skcornea bench material``: the seed-5 and seed-7
+designs of :data:`FINE_TEST_SET_FILES` and ``--n 12 --seed 9``, all with ``--element-size 0.5
+--divisions 2`` (52 simulations; used for no fit; seed-7 runs 9-20 and the seed-9 runs chose
+the shipped chain, the others had chosen before between other candidates)."""
 
 
 def mape(estimate, truth):
@@ -165,6 +182,45 @@ def load_pairs(pairs):
     return levels, meshes
 
 
+def generation_seconds(train_set=None, pairs=None):
+    """What generating the simulations of an estimator cost: the per-run seconds each set
+    stored when it was simulated (``skcornea tonometry simulate-set``), summed.
+
+    Every file counts once, with all its runs (a set in two pairs, or a pair set with runs a
+    level does not use, is counted whole).  The runs were timed single-threaded on the
+    machine that made them, with other jobs beside them, so the sum is what one core
+    needs, sequentially.
+
+    Parameters
+    ----------
+    train_set : str, Path or sequence of them, optional
+        Default :data:`TRAIN_SET_FILES`.
+    pairs : sequence of (coarse, fine), optional
+        Default :data:`PAIR_SET_FILES` (``()``: none).
+
+    Returns
+    -------
+    dict
+        ``total_seconds``, ``total_hours`` and per file (name) its mesh, runs and seconds.
+    """
+    train = [train_set] if isinstance(train_set, (str, Path)) else list(
+        train_set or TRAIN_SET_FILES)
+    pairs = PAIR_SET_FILES if pairs is None else pairs
+    files = list(dict.fromkeys([str(p) for p in train] + [str(p) for pair in pairs for p in pair]))
+    rows, total = {}, 0.0
+    for f in files:
+        c = load_compact_set(f)
+        seconds = c.meta.get("seconds")
+        if not seconds or len(seconds) != len(c.parameters):
+            raise ValueError(f"{f}: the set stores no per-run seconds for its"
+                             f" {len(c.parameters)} runs")
+        total += float(np.sum(seconds))
+        rows[Path(f).name] = {"mesh": c.meta["options"], "runs": int(len(c.parameters)),
+                              "seconds": round(float(np.sum(seconds)), 1)}
+    return {"total_seconds": round(total, 1), "total_hours": round(total / 3600.0, 3),
+            "files": rows}
+
+
 def train_material_estimator(train_set=None, out=None, options=None, progress=None,
                              pairs=None):
     """Build the estimator from a simulation set and save it.
@@ -221,7 +277,9 @@ def benchmark_material(estimator=None, train_set=None, test_set=None, retrain=Fa
     centre of each output range: 34.6 kPa, 110 kPa, 600 for the default ranges), so that a
     target met by the narrowness of a range is not taken for skill, that of the network fed
     with the ROM's own sequences of the test parameters (its error where the ROM is exact),
-    and how often each extrapolation check fired on the (in-range) test sequences.
+    and how often each extrapolation check fired on the (in-range) test sequences.  Its
+    ``generation_hours`` is :func:`generation_seconds` of ``train_set`` and the pair sets the
+    estimator names (the issue's budget: 3 h).
 
     Parameters
     ----------
@@ -231,9 +289,9 @@ def benchmark_material(estimator=None, train_set=None, test_set=None, retrain=Fa
         Default: the shipped training sets, :data:`TRAIN_SET_FILES`.
     test_set : str, Path or sequence of them, optional
         Compact test sets, pooled (:func:`~skcornea.tonometry.simset.concat_compact_sets`);
-        default the shipped ones on the finest level, :data:`FINER_TEST_SET_FILES`
-        (:data:`FINE_TEST_SET_FILES` are the 1.0 mm level's, :data:`TEST_SET_FILE` the
-        training mesh's).
+        default the shipped ones on the finest level, :data:`FINEST_TEST_SET_FILES`
+        (:data:`FINER_TEST_SET_FILES` are the 0.7 mm level's, :data:`FINE_TEST_SET_FILES`
+        the 1.0 mm level's, :data:`TEST_SET_FILE` the training mesh's).
     retrain : bool
         Rebuild the estimator from ``train_set`` (and ``pairs``) first (and time it).
     stream : file-like, optional
@@ -256,7 +314,7 @@ def benchmark_material(estimator=None, train_set=None, test_set=None, retrain=Fa
     if not (np.isfinite(noise_um) and 0.0 <= noise_um <= 100.0):
         raise ValueError(f"noise_um = {noise_um!r}: allowed 0 to 100 um")
     train = _load_sets(train_set or TRAIN_SET_FILES)
-    test = _load_sets(FINER_TEST_SET_FILES if test_set is None else test_set)
+    test = _load_sets(FINEST_TEST_SET_FILES if test_set is None else test_set)
     measured = test.deformation_mm
     if noise_um > 0:
         measured = measured + np.random.default_rng(noise_seed).normal(
@@ -312,6 +370,12 @@ def benchmark_material(estimator=None, train_set=None, test_set=None, retrain=Fa
     inside = np.abs(estimates - truth) <= 2 * stds
     targets = {"c10_kpa": 8.0, "k1_kpa": 30.0, "k2": 25.0}
     mf = est.info.get("multi_fidelity")
+    try:  # the pair files the estimator names, else the shipped files of those names
+        generation = generation_seconds(train_set, [
+            [p if Path(p).exists() else _DATA / Path(p).name for p in pair]
+            for pair in (mf or {}).get("pair_sets", [])])["total_hours"]
+    except (OSError, ValueError) as exc:
+        generation = f"unknown ({exc})"
     out = {"estimator": ("multi-fidelity" if mf else "single-fidelity")
            + ("" if isinstance(estimator, MaterialEstimator) or retrain
               else f" ({estimator or ESTIMATOR_FILE})"),
@@ -331,6 +395,9 @@ def benchmark_material(estimator=None, train_set=None, test_set=None, retrain=Fa
                100 * np.sqrt(np.mean(rel ** 2, axis=0))),
            "mape_standard_error_percent": _per_parameter(
                100 * np.std(np.abs(rel), axis=0, ddof=1) / np.sqrt(len(truth))),
+           "mean_signed_error_percent": _per_parameter(100 * rel.mean(axis=0)),
+           "mean_signed_error_standard_error_percent": _per_parameter(
+               100 * np.std(rel, axis=0, ddof=1) / np.sqrt(len(truth))),
            "targets_percent": targets,
            "met": {n: bool(v <= targets[n]) for n, v in zip(MATERIAL_NAMES, err)},
            "mape_percent_range_centre_baseline": _per_parameter(err_prior),
@@ -339,6 +406,7 @@ def benchmark_material(estimator=None, train_set=None, test_set=None, retrain=Fa
            "extrapolation_flags_on_test_set": flagged,
            "inference_ms_per_eye": round(1e3 * t_inf, 3),
            "training_seconds": est.info.get("training_seconds"),
+           "generation_hours": generation,
            "rom_build_seconds": est.info.get("rom_seconds"),
            "retrained": bool(retrain),
            "noise_um": float(noise_um),
@@ -348,8 +416,8 @@ def benchmark_material(estimator=None, train_set=None, test_set=None, retrain=Fa
 
 
 CYLINDER_BIAS_PERCENT_PER_D = {
-    "mean": {"c10_kpa": 0.57, "k2": 23.59},
-    "imaged_meridian": {"c10_kpa": 2.45, "k2": 2.94},
+    "mean": {"c10_kpa": 1.68, "k2": 11.46},
+    "imaged_meridian": {"c10_kpa": 1.38, "k2": 3.99},
 }
 """Largest change of the shipped estimator's C10 and k2 per dioptre of anterior cylinder
 [%/D], per geometry input (:class:`~skcornea.tonometry.estimator.KeratometryInput` values),
@@ -357,14 +425,14 @@ over the toric variants of ``validation/airpuff-cylinder`` (R13, R51, R63; each 
 same eye without cylinder); a test recomputes them from the committed runs.  The training eyes
 are rotationally symmetric, so these are extrapolation biases."""
 
-CYLINDER_TOLERANCE_D = {"mean": 0.0, "imaged_meridian": 0.75}
+CYLINDER_TOLERANCE_D = {"mean": 0.25, "imaged_meridian": 1.0}
 """Anterior cylinder [D] above which :func:`estimate_material` warns that it extrapolates, per
 geometry input: the largest cylinder, in 0.25 D steps, at which both biases of
 :data:`CYLINDER_BIAS_PERCENT_PER_D` stay under half the shipped estimator's RMS errors on its
-test runs (C10 4.1 %, k2 9.5 %); a test recomputes the rule.  With Km as input a toric eye's
-k2 is biased by up to ~24 % per dioptre, so every cylinder is warned about; the imaged
-meridian's power (the default, :data:`~skcornea.tonometry.estimator.DEFAULT_KERATOMETRY`)
-trades most of that for a C10 bias of up to 2.5 % per dioptre."""
+test runs (C10 3.7 %, k2 8.6 %); a test recomputes the rule.  With Km as input a toric eye's
+k2 is biased by up to ~11 % per dioptre; the imaged meridian's power (the default, the input
+with the larger tolerance, :data:`~skcornea.tonometry.estimator.DEFAULT_KERATOMETRY`) cuts
+that to ~4 % per dioptre at a C10 bias of up to 1.4 % per dioptre."""
 
 
 def estimate_material(sequence, topography=None, iop_mmhg=None, estimator=None,
@@ -375,8 +443,10 @@ def estimate_material(sequence, topography=None, iop_mmhg=None, estimator=None,
     Parameters
     ----------
     sequence : CorvisSequence
-    topography : skcornea.eye.SummaryTopography or dict, optional
-        A topography, or a dict with ``km_d``, ``cct_um`` and optionally
+    topography : skcornea.eye.SummaryTopography, skcornea.eye.MapTopography or dict, optional
+        A topography (a map is read through its central biconic fits,
+        :func:`skcornea.geometry.summary_topography`), or a dict with ``km_d``, ``cct_um`` and
+        optionally
         ``posterior_radius_mm`` (default: Dubbelman's ratio 0.81 times 337.5 / Km),
         ``cylinder_d`` (anterior K2 - K1 [D], default 0) and ``flat_axis_deg`` (default 0);
         default: the sequence's own.
@@ -404,12 +474,15 @@ def estimate_material(sequence, topography=None, iop_mmhg=None, estimator=None,
         topography's ``topography_km_d``, ``cylinder_d`` and ``flat_axis_deg`` and the
         ``keratometry`` input used.
     """
-    from skcornea.eye import Keratometry, SummaryTopography
+    from skcornea.eye import Keratometry, MapTopography, SummaryTopography
+    from skcornea.geometry import summary_topography
     from skcornea.tonometry.estimator import DEFAULT_KERATOMETRY, KeratometryInput, geometry_of
 
     est = estimator or load_estimator()
     topo = topography if topography is not None else sequence.topography
-    if not hasattr(topo, "keratometry"):
+    if isinstance(topo, MapTopography):
+        topo = summary_topography(topo)
+    elif not isinstance(topo, SummaryTopography):
         missing = [k for k in ("km_d", "cct_um") if k not in (topo or {})]
         if missing:
             raise ValueError(f"the topography lacks {', '.join(missing)} (give --eye or --km and"
