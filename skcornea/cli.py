@@ -589,7 +589,19 @@ def _material_estimate(args):
 
     seq = read_sequence(args.sequence)
     topo = None
-    if args.eye:
+    maps = (args.anterior_map, args.posterior_map)
+    if any(maps):
+        from skcornea.eye import ElevationGrid, MapTopography
+
+        if not all(maps) or args.cct is None:
+            raise ValueError("--anterior-map and --posterior-map go together, with --cct (a map"
+                             " gives a surface's shape, not the thickness)")
+        if args.eye or args.km is not None:
+            raise ValueError("give the maps (--anterior-map, --posterior-map, --cct), --eye or"
+                             " --km/--cct, not several")
+        topo = MapTopography(ElevationGrid.from_csv(args.anterior_map),
+                             ElevationGrid.from_csv(args.posterior_map), cct_um=args.cct)
+    elif args.eye:
         from skcornea.cohort_data import load_eye
 
         topo = load_eye(args.eye).topography
@@ -609,9 +621,9 @@ def _add_material_parser(sub):
     msub = m.add_subparsers(dest="material_command", required=True)
     e = msub.add_parser("estimate", help="C10, k1, k2 with their ensemble spread, JSON",
                         description="Read a Corvis deformation sequence (the JSON or CSV format"
-                        " of skcornea.tonometry.corvis), take the geometry from --eye, --km/--cct"
-                        " or the file, the IOP from --iop, the file or wIOP (Eq. 1), and run the"
-                        " shipped network ensemble.  Inputs outside the training ranges are"
+                        " of skcornea.tonometry.corvis), take the geometry from --eye, --km/--cct,"
+                        " the elevation maps or the file, the IOP from --iop, the file or wIOP"
+                        " (Eq. 1), and run the shipped network ensemble.  Inputs outside the training ranges are"
                         " warned about ('extrapolating') and listed in the result.")
     e.add_argument("sequence", help="a .json or .csv sequence file")
     e.add_argument("--eye", help="cohort eye id whose topography to use (e.g. R13)")
@@ -622,6 +634,11 @@ def _add_material_parser(sub):
     e.add_argument("--cylinder", type=float,
                    help="anterior keratometric cylinder K2 - K1 [D] (default 0)")
     e.add_argument("--axis", type=float, help="flat axis of the cylinder [deg] (default 0)")
+    e.add_argument("--anterior-map", metavar="CSV",
+                   help="anterior elevation map (skcornea.eye.ElevationGrid's CSV format; with"
+                   " --posterior-map and --cct): read through its biconic fit over the central"
+                   " 3 mm (skcornea.geometry.summary_topography)")
+    e.add_argument("--posterior-map", metavar="CSV", help="posterior elevation map, likewise")
     e.add_argument("--keratometry", choices=["imaged_meridian", "mean"],
                    help="geometry input of a toric cornea: the power of the horizontal"
                    " meridian the Corvis images (the default, DEFAULT_KERATOMETRY) or Km"

@@ -785,3 +785,36 @@ def test_map_topography_is_read_through_its_central_biconic_fits(toy_estimator):
                            zone_diameter_mm=7.0)
     with pytest.raises(ValueError, match=r"zone_diameter_mm = 0.0 is outside the allowed range"):
         summary_topography(topo, zone_diameter_mm=0.0)
+
+
+def test_material_estimate_cli_reads_elevation_maps(tmp_path, capsys):
+    """`material estimate --anterior-map --posterior-map --cct`: elevation grids (CSV) of a
+    known toric cornea give the estimate of its summary values; incomplete or mixed geometry
+    options are refused."""
+    from skcornea.cli import main
+    from skcornea.eye import ElevationGrid, Keratometry
+    from skcornea.geometry import BiconicSurface, biconic_from_keratometry
+
+    x = np.linspace(-4.0, 4.0, 81)
+    xx, yy = np.meshgrid(x, x)
+    paths = []
+    for name, surface in (("a", biconic_from_keratometry(Keratometry(43.2, 44.0, 10.0), -0.18)),
+                          ("p", BiconicSurface(6.45, 6.45, 0.0, -0.38, -0.38))):
+        paths.append(str(tmp_path / f"{name}.csv"))
+        ElevationGrid(x, x, surface(xx, yy)).to_csv(paths[-1])
+    seq = str(EXAMPLE_SEQUENCE_FILE)
+    assert main(["material", "estimate", seq, "--anterior-map", paths[0], "--posterior-map",
+                 paths[1], "--cct", "565"]) == 0
+    by_map = json.loads(capsys.readouterr().out)
+    assert main(["material", "estimate", seq, "--km", "43.6", "--cylinder", "0.8", "--axis", "10",
+                 "--posterior-radius", "6.45", "--cct", "565"]) == 0
+    by_values = json.loads(capsys.readouterr().out)
+    assert by_map["geometry"]["cylinder_d"] == pytest.approx(0.8, abs=1e-3)
+    assert by_map["geometry"]["flat_axis_deg"] == pytest.approx(10.0, abs=0.01)
+    assert by_map["geometry"]["km_d"] == pytest.approx(by_values["geometry"]["km_d"], abs=1e-3)
+    assert by_map["c10_kpa"] == pytest.approx(by_values["c10_kpa"], rel=1e-4)
+    with pytest.raises(ValueError, match="--anterior-map and --posterior-map go together"):
+        main(["material", "estimate", seq, "--anterior-map", paths[0], "--cct", "565"])
+    with pytest.raises(ValueError, match="not several"):
+        main(["material", "estimate", seq, "--anterior-map", paths[0], "--posterior-map",
+              paths[1], "--cct", "565", "--km", "43.6"])
