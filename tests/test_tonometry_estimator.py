@@ -9,6 +9,7 @@ estimator and sets are exercised as they are.  The benchmark figures come from
 import json
 import math
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -515,9 +516,17 @@ def test_benchmark_on_the_shipped_sets():
     assert 0 < out["rom"]["held_out_relative_error_median"] < 0.1
     assert all(abs(out["mean_signed_error_percent"][n]) <= m[n] + 0.01 for n in m)
     # the pair sets the estimator names are found in a fresh checkout by their names
+    from dataclasses import replace
+
     from skcornea.tonometry.material import generation_seconds
 
     assert out["generation_hours"] == generation_seconds()["total_hours"]
+    est = load_estimator()
+    mf = dict(est.info["multi_fidelity"])
+    mf["pair_sets"] = [["/elsewhere/" + Path(p).name for p in pair] for pair in mf["pair_sets"]]
+    moved = replace(est, info=dict(est.info, multi_fidelity=mf))
+    assert benchmark_material(moved, stream=io.StringIO(), repeats=1)["generation_hours"] == (
+        out["generation_hours"])
 
 
 def test_bench_material_cli_writes_json(tmp_path, capsys):
@@ -636,7 +645,6 @@ def test_committed_cylinder_study_is_recomputed(tmp_path, capsys):
     kept Km then) still fails."""
     import importlib.util
     import io
-    from pathlib import Path
 
     from skcornea.tonometry.estimator import DEFAULT_KERATOMETRY
     from skcornea.tonometry.material import (CYLINDER_BIAS_PERCENT_PER_D, CYLINDER_TOLERANCE_D,
