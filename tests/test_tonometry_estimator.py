@@ -826,3 +826,23 @@ def test_material_estimate_cli_reads_elevation_maps(tmp_path, capsys):
     with pytest.raises(ValueError, match="not several"):
         main(["material", "estimate", seq, "--anterior-map", paths[0], "--posterior-map",
               paths[1], "--cct", "565", "--km", "43.6"])
+
+
+def test_committed_six_run_refinement_is_recomputed(tmp_path):
+    """validation/airpuff-refinement/: the six 0.35:2 runs against their 0.7:2 and 0.5:2
+    counterparts give the committed table, and the rule fixed before the runs (both criteria on
+    at least 5 of 6) holds."""
+    import importlib.util
+    import io
+
+    v = Path(__file__).resolve().parents[1] / "validation" / "airpuff-refinement"
+    if not (v / "six_runs.json").exists():
+        pytest.skip("no validation/airpuff-refinement/ in this checkout")
+    spec = importlib.util.spec_from_file_location("six_runs", v / "six_runs.py")
+    study = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(study)
+    out = study.report(tmp_path / "s.json", stream=io.StringIO())
+    assert json.loads((tmp_path / "s.json").read_text()) == json.loads(
+        (v / "six_runs.json").read_text())
+    assert len(out["rows"]) == 6 and out["n_meeting"] >= 5
+    assert all(2.0 < r["order"] < 5.0 for r in out["rows"])
