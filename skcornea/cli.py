@@ -623,8 +623,9 @@ def _add_material_parser(sub):
                         description="Read a Corvis deformation sequence (the JSON or CSV format"
                         " of skcornea.tonometry.corvis), take the geometry from --eye, --km/--cct,"
                         " the elevation maps or the file, the IOP from --iop, the file or wIOP"
-                        " (Eq. 1), and run the shipped network ensemble.  Inputs outside the training ranges are"
-                        " warned about ('extrapolating') and listed in the result.")
+                        " (Eq. 1), and run the shipped network ensemble.  Inputs outside the"
+                        " training ranges are warned about ('extrapolating') and listed in the"
+                        " result.")
     e.add_argument("sequence", help="a .json or .csv sequence file")
     e.add_argument("--eye", help="cohort eye id whose topography to use (e.g. R13)")
     e.add_argument("--km", type=float, help="mean anterior keratometry [D]")
@@ -674,8 +675,9 @@ def _add_tonometry_parser(sub):
     tr = tsub.add_parser("train", help="rebuild the material estimator (ROM + network ensemble)"
                          " from a simulation set, seeded",
                          description="POD ROM of the simulation set (polynomial trend, kriged"
-                         " residuals), its multi-fidelity correction, a ROM-generated training set, and the torch MLP ensemble; writes the"
-                         " estimator file (default: the shipped one).")
+                         " residuals), its multi-fidelity correction, a ROM-generated training"
+                         " set, and the torch MLP ensemble; writes the estimator file (default:"
+                         " the shipped one).")
     tr.add_argument("--set", action="append",
                     help="compact set file or set folder on the training mesh (repeatable:"
                     " pooled; default: the shipped training sets)")

@@ -19,8 +19,9 @@ zone to the limbus), :class:`OffsetSurface` (parallel surface along the normal),
 :class:`TranslatedSurface`.  :func:`cornea_surfaces` assembles the model's pair from an eye's
 topography with an explicit epithelium option (:class:`EpitheliumHandling`).
 :func:`summary_topography` reduces a map topography to summary values (biconic fits of both
-surfaces over a central zone).  :func:`best_fit_sphere` fits a sphere to points (the paper's limbus boundary condition is radial
-in the spherical system centred on the best-fit sphere of the cornea).
+surfaces over a central zone).  :func:`best_fit_sphere` fits a sphere to points (the paper's
+limbus boundary condition is radial in the spherical system centred on the best-fit sphere of
+the cornea).
 """
 
 from __future__ import annotations
