@@ -611,7 +611,8 @@ def _material_estimate(args):
                 "flat_axis_deg": args.axis}
         topo = {k: v for k, v in topo.items() if v is not None}
     result = estimate_material(seq, topo, args.iop, load_estimator(args.estimator),
-                               args.allow_extrapolation, keratometry=args.keratometry)
+                               args.allow_extrapolation, keratometry=args.keratometry,
+                               velocity_smoothing_frames=args.velocity_smoothing)
     _emit({"sequence": str(args.sequence), **result}, args.json)
     return 0
 
@@ -645,6 +646,10 @@ def _add_material_parser(sub):
                    " meridian the Corvis images (the default, DEFAULT_KERATOMETRY) or Km"
                    " (docs/tonometry.rst)")
     e.add_argument("--iop", type=float, help="IOP [mmHg] (default: the file's, else wIOP)")
+    e.add_argument("--velocity-smoothing", type=int, default=0, metavar="FRAMES",
+                   help="without --iop: differentiate the apex deformation for wIOP's time of"
+                   " maximum velocity with a Savitzky-Golay cubic over this odd number of"
+                   " frames (>= 5; default 0: central differences; for a noisy film)")
     e.add_argument("--allow-extrapolation", action="store_true",
                    help="accept a time of max velocity outside Eq. (1)'s range (warned)")
     e.add_argument("--estimator", help="estimator file (default: the shipped one)")

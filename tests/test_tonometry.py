@@ -364,3 +364,39 @@ def test_pod_basis_recovers_low_rank_sequences():
     assert err == pytest.approx(basis.singular_values[2] ** 2, rel=1e-8)
     with pytest.raises(ValueError, match="snapshot length"):
         basis.coefficients(np.zeros(10))
+
+
+def test_apex_velocity_savitzky_golay():
+    """apex_velocity: central differences by default; the Savitzky-Golay quadratic is exact on
+    a quadratic, reduces white noise by sqrt(N (N^2 - 1) / 24) against central differences
+    (the variance of its centre weights k / sum k^2), and on a noisy raised-cosine push
+    (velocity maximum at T / 2 exactly) finds the time of maximum velocity closer than central
+    differences; bad frame counts are refused."""
+    from skcornea.tonometry.observables import apex_velocity, extract_observables
+
+    t = np.arange(140) / 4.33  # ms, the Corvis frame rate
+    quadratic = -0.05 * t**2 + 0.3 * t
+    assert np.allclose(apex_velocity(t, quadratic, 21), -0.1 * t + 0.3, atol=1e-10)
+    assert np.array_equal(apex_velocity(t, quadratic), np.gradient(quadratic, t))
+    rng = np.random.default_rng(0)
+    noise = rng.normal(scale=1e-3, size=(400, len(t)))
+    inner = slice(15, -15)
+    for n in (5, 21):
+        sd_sg = np.std([apex_velocity(t, e, n)[inner] for e in noise])
+        sd_cd = np.std([apex_velocity(t, e)[inner] for e in noise])
+        assert sd_cd / sd_sg == pytest.approx(np.sqrt(n * (n * n - 1) / 24), rel=0.05), n
+    T = 20.0
+    push = 1.0 * (1 - np.cos(np.pi * np.clip(t, 0, T) / T)) / 2  # max velocity at T / 2
+    err = {0: [], 21: []}
+    for e in noise[:100] * 2.0:  # 2 um of white noise
+        for n in err:
+            err[n].append(extract_observables(t, push + e, velocity_smoothing_frames=n)
+                          .time_max_velocity_ms - T / 2)
+    rms = {n: float(np.sqrt(np.mean(np.square(v)))) for n, v in err.items()}
+    print("time of max velocity, RMS error with 2 um of noise [ms]:", rms)
+    assert rms[21] < 0.5 * rms[0]
+    clean = extract_observables(t, push, velocity_smoothing_frames=21).time_max_velocity_ms
+    assert abs(clean - T / 2) < 0.05
+    for bad in (4, 6, -1, 141, 2.5):
+        with pytest.raises(ValueError, match="velocity_smoothing_frames = .*allowed 0"):
+            apex_velocity(t, push, bad)

@@ -846,3 +846,19 @@ def test_committed_six_run_refinement_is_recomputed(tmp_path):
         (v / "six_runs.json").read_text())
     assert len(out["rows"]) == 6 and out["n_meeting"] >= 5
     assert all(2.0 < r["order"] < 5.0 for r in out["rows"])
+
+
+def test_material_estimate_velocity_smoothing(capsys):
+    """--velocity-smoothing changes the time of maximum velocity (and so wIOP), not the
+    material estimate when the IOP is given; an even frame count is refused."""
+    from skcornea.cli import main
+
+    seq = str(EXAMPLE_SEQUENCE_FILE)
+    assert main(["material", "estimate", seq]) == 0
+    plain = json.loads(capsys.readouterr().out)
+    assert main(["material", "estimate", seq, "--velocity-smoothing", "21"]) == 0
+    smooth = json.loads(capsys.readouterr().out)
+    assert smooth["c10_kpa"] == plain["c10_kpa"] and smooth["iop_source"] == "given"
+    assert 0 < abs(smooth["time_max_velocity_ms"] - plain["time_max_velocity_ms"]) < 0.3
+    with pytest.raises(ValueError, match="velocity_smoothing_frames = 20"):
+        main(["material", "estimate", seq, "--velocity-smoothing", "20"])

@@ -544,7 +544,8 @@ def shape_check_excess(residual, noise_sd, rank, norm, max_projection_error):
 
 
 def estimate_from_deformation(deformation_mm, times_ms, km_d, cct_um, posterior_ratio,
-                              iop_mmhg=None, estimator=None, allow_extrapolation=False):
+                              iop_mmhg=None, estimator=None, allow_extrapolation=False,
+                              velocity_smoothing_frames=0):
     """C10, k1, k2 with uncertainty from a deformation sequence on the estimator's positions.
 
     Parameters
@@ -556,12 +557,18 @@ def estimate_from_deformation(deformation_mm, times_ms, km_d, cct_um, posterior_
         Geometry.
     iop_mmhg : float, optional
         The IOP; default: wIOP, Eq. (1), from the time of maximum apex velocity of the
-        sequence (central differences; ``ValueError`` outside Eq. (1)'s validity range unless
+        sequence (``ValueError`` outside Eq. (1)'s validity range unless
         ``allow_extrapolation``).
     estimator : MaterialEstimator, optional
         Default: the shipped one.
     allow_extrapolation : bool
         Passed to :func:`skcornea.tonometry.wiop.wiop`.
+    velocity_smoothing_frames : int
+        How the apex velocity of that time is differentiated
+        (:func:`skcornea.tonometry.observables.apex_velocity`): 0 (default) central
+        differences, an odd N >= 5 a Savitzky-Golay derivative over N frames (for a noisy
+        film; ``docs/tonometry.rst``, "Measurement noise").  The material estimate itself does
+        not depend on it.
 
     Returns
     -------
@@ -584,7 +591,7 @@ def estimate_from_deformation(deformation_mm, times_ms, km_d, cct_um, posterior_
         raise ValueError(f"deformation_mm has shape {d.shape}; the estimator takes"
                          f" ({len(est.times_ms)} frames, {len(est.positions_mm)} positions)")
     j0 = int(np.argmin(np.abs(est.positions_mm)))
-    obs = extract_observables(t, d[:, j0])
+    obs = extract_observables(t, d[:, j0], velocity_smoothing_frames=velocity_smoothing_frames)
     tmv = obs.time_max_velocity_ms
     source = "given"
     if iop_mmhg is None:

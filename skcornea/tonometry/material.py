@@ -437,7 +437,7 @@ that to ~4 % per dioptre at a C10 bias of up to 1.4 % per dioptre."""
 
 def estimate_material(sequence, topography=None, iop_mmhg=None, estimator=None,
                       allow_extrapolation=False, keratometry=None,
-                      cylinder_tolerance_d=None):
+                      cylinder_tolerance_d=None, velocity_smoothing_frames=0):
     """Parameters of one eye from a Corvis sequence.
 
     Parameters
@@ -465,6 +465,10 @@ def estimate_material(sequence, topography=None, iop_mmhg=None, estimator=None,
         :class:`~skcornea.tonometry.wiop.ExtrapolationWarning`, and ``cylinder_d`` in
         ``extrapolating``); default :data:`CYLINDER_TOLERANCE_D` of the ``keratometry``
         input.
+    velocity_smoothing_frames : int
+        The apex velocity's differentiation for wIOP
+        (:func:`~skcornea.tonometry.estimator.estimate_from_deformation`; default 0, central
+        differences).
 
     Returns
     -------
@@ -498,7 +502,7 @@ def estimate_material(sequence, topography=None, iop_mmhg=None, estimator=None,
         iop_mmhg = sequence.iop_mmhg
     d = sequence.resampled(est.positions_mm)
     out = estimate_from_deformation(d, sequence.times_ms, k_d, cct, ratio, iop_mmhg, est,
-                                    allow_extrapolation)
+                                    allow_extrapolation, velocity_smoothing_frames)
     cyl = topo.keratometry.cylinder_d
     tolerance = (CYLINDER_TOLERANCE_D[choice.value] if cylinder_tolerance_d is None
                  else float(cylinder_tolerance_d))

@@ -6,7 +6,9 @@ deformation is positive inward (towards the eye), :math:`d(t) = -(z_{apex}(t) - 
 
 - **time of maximum velocity**: the time of the largest inward apex velocity, refined between
   frames by the vertex of the parabola through the largest sample and its two neighbours
-  (the frame interval of 0.231 ms would otherwise quantise wIOP by ~0.8 mmHg);
+  (the frame interval of 0.231 ms would otherwise quantise wIOP by ~0.8 mmHg); the velocity
+  is the central difference of the deformation by default, or a Savitzky-Golay derivative
+  (:func:`apex_velocity`, ``velocity_smoothing_frames``) for a noisy measured film;
 - **deformation amplitude**: the largest inward apex displacement, and the **highest
   concavity time** at which it occurs (parabolic refinement likewise).  The model has no
   whole-eye motion, so this is also the deflection amplitude;
@@ -25,7 +27,8 @@ import numpy as np
 from scipy.spatial import Delaunay
 import scipy.sparse as sp
 
-__all__ = ["SurfaceSampler", "AirPuffObservables", "extract_observables", "peak_time",
+__all__ = ["SurfaceSampler", "AirPuffObservables", "extract_observables", "apex_velocity",
+           "peak_time",
            "apex_curvature_coefficient", "cumulative_work", "work_balance_time"]
 
 
@@ -195,8 +198,38 @@ def apex_curvature_coefficient(x_mm, z_mm, apex_x_mm=0.0, fit_half_width_mm=1.0)
     return float(np.linalg.lstsq(A, np.asarray(z_mm, dtype=float)[m], rcond=None)[0][2])
 
 
+def apex_velocity(times_ms, apex_deformation_mm, smoothing_frames=0):
+    r"""Inward apex velocity [m/s] of a sampled deformation [mm] at uniform times [ms].
+
+    ``smoothing_frames = 0`` (default): central differences (one-sided at the ends,
+    ``numpy.gradient``), exact for quadratics and free of bias on a smooth simulated sequence.
+    An odd ``smoothing_frames`` N >= 5: the derivative of the least-squares quadratic over N
+    frames centred on each frame (Savitzky & Golay, Anal Chem 36, 1964;
+    ``scipy.signal.savgol_filter`` with ``polyorder=2, deriv=1``; the ends fitted on the first
+    and last N frames).  Its centre weights are :math:`k / \sum k^2` (k = -(N-1)/2 ..
+    (N-1)/2), so away from the ends white noise of SD :math:`\sigma` on the deformation
+    reaches the velocity with SD :math:`\sigma \sqrt{12 / (N (N^2 - 1))} / \Delta t`,
+    against :math:`\sigma / (\sqrt 2 \Delta t)` for central differences:
+    :math:`\sqrt{N (N^2 - 1) / 24}` times less (2.2 for N = 5, 19.6 for N = 21), at a bias that
+    grows with N where the deformation's third derivative is large.  Which filter the Corvis
+    ST itself applies is not known to this package.
+    """
+    from scipy.signal import savgol_filter
+
+    t = np.asarray(times_ms, dtype=float)
+    d = np.asarray(apex_deformation_mm, dtype=float)
+    n = int(smoothing_frames)
+    if n != smoothing_frames or n < 0 or (n and (n < 5 or n % 2 == 0 or n > len(t))):
+        raise ValueError(f"velocity_smoothing_frames = {smoothing_frames!r}: allowed 0 (central"
+                         f" differences) or an odd number of frames from 5 to {len(t)}")
+    if n == 0:
+        return np.gradient(d, t)
+    return savgol_filter(d, n, 2, deriv=1, delta=float(np.mean(np.diff(t))), mode="interp")
+
+
 def extract_observables(times_ms, apex_deformation_mm, apex_velocity_m_per_s=None,
-                        profile_x_mm=None, profile_z_mm=None, fit_half_width_mm=1.0):
+                        profile_x_mm=None, profile_z_mm=None, fit_half_width_mm=1.0,
+                        velocity_smoothing_frames=0):
     """Device observables from an apex signal and (optionally) the anterior profiles.
 
     Parameters
@@ -206,12 +239,14 @@ def extract_observables(times_ms, apex_deformation_mm, apex_velocity_m_per_s=Non
     apex_deformation_mm : array_like, shape (n_frames,)
         Inward apex displacement [mm] (0 at the first frame).
     apex_velocity_m_per_s : array_like, optional
-        Inward apex velocity [m/s]; default: central differences of the deformation.
+        Inward apex velocity [m/s]; default: :func:`apex_velocity` of the deformation.
     profile_x_mm, profile_z_mm : array_like, shape (n_frames, n_points), optional
         Deformed anterior profile along the horizontal meridian, per frame; without them the
         applanation times are None.
     fit_half_width_mm : float
         Half-width of the parabola fit of the applanation criterion [mm].
+    velocity_smoothing_frames : int
+        :func:`apex_velocity`'s ``smoothing_frames`` (default 0: central differences).
 
     Returns
     -------
@@ -225,8 +260,8 @@ def extract_observables(times_ms, apex_deformation_mm, apex_velocity_m_per_s=Non
     dt = np.diff(t)
     if np.any(dt <= 0) or np.ptp(dt) > 1e-6 * dt.mean():
         raise ValueError("times_ms must be uniformly spaced and increasing")
-    v = np.gradient(d, t) if apex_velocity_m_per_s is None else np.asarray(
-        apex_velocity_m_per_s, dtype=float)
+    v = apex_velocity(t, d, velocity_smoothing_frames) if apex_velocity_m_per_s is None else (
+        np.asarray(apex_velocity_m_per_s, dtype=float))
     if v.shape != t.shape:
         raise ValueError(f"apex_velocity_m_per_s has shape {v.shape}, expected {t.shape}")
     t_v, v_max = peak_time(t, v)
