@@ -634,6 +634,20 @@ def test_concat_compact_sets_pools_and_checks():
         simset.concat_compact_sets([])
 
 
+def _validation_study(folder, script, committed):
+    """(folder path, imported script module) of a study in validation/; skips the test in a
+    checkout without it (an installed package)."""
+    import importlib.util
+
+    v = Path(__file__).resolve().parents[1] / "validation" / folder
+    if not (v / committed).exists():
+        pytest.skip(f"no validation/{folder}/ in this checkout")
+    spec = importlib.util.spec_from_file_location(Path(script).stem, v / script)
+    study = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(study)
+    return v, study
+
+
 def test_committed_cylinder_study_is_recomputed(tmp_path, capsys):
     """validation/airpuff-cylinder/: the committed table is recomputed from the committed runs
     with the shipped estimator, and what the docs, CYLINDER_BIAS_PERCENT_PER_D,
@@ -643,19 +657,13 @@ def test_committed_cylinder_study_is_recomputed(tmp_path, capsys):
     input is the one with the larger tolerance on R63 alone (the rule fixed before R63 was
     simulated) and on all three eyes (session 8's), although session 6's rule on R51 (which
     kept Km then) still fails."""
-    import importlib.util
     import io
 
     from skcornea.tonometry.estimator import DEFAULT_KERATOMETRY
     from skcornea.tonometry.material import (CYLINDER_BIAS_PERCENT_PER_D, CYLINDER_TOLERANCE_D,
                                              benchmark_material)
 
-    v = Path(__file__).resolve().parents[1] / "validation" / "airpuff-cylinder"
-    if not (v / "cylinder.json").exists():
-        pytest.skip("no validation/airpuff-cylinder/ in this checkout")
-    spec = importlib.util.spec_from_file_location("cylinder_study", v / "cylinder.py")
-    study = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(study)
+    v, study = _validation_study("airpuff-cylinder", "cylinder.py", "cylinder.json")
     out = study.report(v / "runs", None, tmp_path / "c.json")
     assert json.loads((tmp_path / "c.json").read_text()) == json.loads(
         (v / "cylinder.json").read_text())
@@ -832,15 +840,9 @@ def test_committed_six_run_refinement_is_recomputed(tmp_path):
     """validation/airpuff-refinement/: the six 0.35:2 runs against their 0.7:2 and 0.5:2
     counterparts give the committed table, and the rule fixed before the runs (both criteria on
     at least 5 of 6) holds."""
-    import importlib.util
     import io
 
-    v = Path(__file__).resolve().parents[1] / "validation" / "airpuff-refinement"
-    if not (v / "six_runs.json").exists():
-        pytest.skip("no validation/airpuff-refinement/ in this checkout")
-    spec = importlib.util.spec_from_file_location("six_runs", v / "six_runs.py")
-    study = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(study)
+    v, study = _validation_study("airpuff-refinement", "six_runs.py", "six_runs.json")
     out = study.report(tmp_path / "s.json", stream=io.StringIO())
     assert json.loads((tmp_path / "s.json").read_text()) == json.loads(
         (v / "six_runs.json").read_text())

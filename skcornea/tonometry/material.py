@@ -115,10 +115,14 @@ def mape(estimate, truth):
     return 100.0 * np.mean(np.abs(e - t) / np.abs(t), axis=0)
 
 
+def _set_paths(paths):
+    """A set path or a sequence of them, as a list."""
+    return [paths] if isinstance(paths, (str, Path)) else list(paths)
+
+
 def _load_sets(paths):
     """One pooled :class:`~skcornea.tonometry.simset.CompactSet` of a set path or paths."""
-    return concat_compact_sets(load_compact_set(p) for p in (
-        [paths] if isinstance(paths, (str, Path)) else paths))
+    return concat_compact_sets(load_compact_set(p) for p in _set_paths(paths))
 
 
 def _per_parameter(values, digits=2):
@@ -203,8 +207,7 @@ def generation_seconds(train_set=None, pairs=None):
     dict
         ``total_seconds``, ``total_hours`` and per file (name) its mesh, runs and seconds.
     """
-    train = [train_set] if isinstance(train_set, (str, Path)) else list(
-        train_set or TRAIN_SET_FILES)
+    train = _set_paths(train_set or TRAIN_SET_FILES)
     pairs = PAIR_SET_FILES if pairs is None else pairs
     files = list(dict.fromkeys([str(p) for p in train] + [str(p) for pair in pairs for p in pair]))
     rows, total = {}, 0.0
